@@ -1,0 +1,438 @@
+"""Damped natural frequencies, mode tracking and the Campbell diagram.
+
+Rotor modes solve (lam^2 M + lam (D + W G) + K) x = 0 with lam = -zeta wn + i wd
+(rad/s). Only underdamped modes (wd > 0) are reported, sorted by wd.
+
+Whirl of a mode: with complex amplitudes X, Y of the x and y translations at each node,
+the forward part is |X + i Y| / 2 and the backward part |X - i Y| / 2 (spin from +x to
++y). A mode is "forward" or "backward" when every node whirls that way, else "mixed";
+``forward_fraction`` is the energy share of the forward parts (> 0.5: forward dominant).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg as sla
+import scipy.sparse.linalg as spla
+from scipy.optimize import linear_sum_assignment
+
+from .errors import ModelError, SolverError
+from .system import RotorSystem, equilibrate
+
+
+def _ro(a):
+    a = np.array(a)
+    a.setflags(write=False)
+    return a
+
+
+@dataclass(frozen=True)
+class Modes:
+    """Damped modes at one speed (sorted by wd).
+
+    Attributes
+    ----------
+    speed_rad_s : float
+    eigenvalues : ndarray complex (k,)   1/s
+    wd_rad_s, wn_rad_s, damping_ratio : ndarray (k,)
+    whirl : tuple of str            "forward", "backward" or "mixed"
+    forward_fraction : ndarray (k,)  energy share of forward whirl
+    horizontal_fraction : ndarray (k,)  energy share of x translations
+    shapes : ndarray complex (k, n)  eigenvectors (unit norm over translations)
+    """
+
+    speed_rad_s: float
+    eigenvalues: np.ndarray
+    wd_rad_s: np.ndarray
+    wn_rad_s: np.ndarray
+    damping_ratio: np.ndarray
+    whirl: tuple
+    forward_fraction: np.ndarray
+    horizontal_fraction: np.ndarray
+    shapes: np.ndarray
+    diagnostics: dict = field(default_factory=dict)
+
+    @property
+    def wd_hz(self):
+        return self.wd_rad_s / (2 * np.pi)
+
+    def to_dict(self) -> dict:
+        return {
+            "speed_rad_s": self.speed_rad_s,
+            "speed_rpm": self.speed_rad_s * 30 / np.pi,
+            "modes": [
+                {
+                    "wd_rad_s": float(self.wd_rad_s[i]),
+                    "wd_hz": float(self.wd_rad_s[i] / (2 * np.pi)),
+                    "wn_rad_s": float(self.wn_rad_s[i]),
+                    "damping_ratio": float(self.damping_ratio[i]),
+                    "whirl": self.whirl[i],
+                    "forward_fraction": float(self.forward_fraction[i]),
+                    "horizontal_fraction": float(self.horizontal_fraction[i]),
+                }
+                for i in range(len(self.wd_rad_s))
+            ],
+        }
+
+
+def _translation_index(system: RotorSystem):
+    nr = system.rotor_dofs or system.n
+    nodes = nr // 4
+    return 4 * np.arange(nodes), 4 * np.arange(nodes) + 1
+
+
+def whirl_measures(system: RotorSystem, shapes):
+    """(whirl labels, forward fraction, horizontal fraction) of mode shapes (k, n)."""
+    ix, iy = _translation_index(system)
+    X, Y = shapes[:, ix], shapes[:, iy]
+    f = np.abs(X + 1j * Y) ** 2
+    b = np.abs(X - 1j * Y) ** 2
+    tot = f.sum(1) + b.sum(1)
+    ff = np.where(tot > 0, f.sum(1) / np.where(tot > 0, tot, 1), 0.5)
+    hx = np.abs(X) ** 2
+    hy = np.abs(Y) ** 2
+    hf = hx.sum(1) / np.maximum(hx.sum(1) + hy.sum(1), 1e-300)
+    # nodes that move at all decide the label
+    big = (f + b) > 1e-6 * (f + b).max(axis=1, keepdims=True)
+    labels = []
+    for i in range(len(shapes)):
+        fw = f[i, big[i]] >= b[i, big[i]]
+        labels.append("forward" if fw.all() else "backward" if not fw.any() else "mixed")
+    return tuple(labels), ff, hf
+
+
+def _oscillatory(lam):
+    """Underdamped eigenvalues: finite, Im > 0 and damping ratio below 0.99.
+
+    Real (overdamped) eigenvalues come out of the solvers with round-off imaginary
+    parts; a damping ratio of 0.99 or more is treated as non-oscillatory.
+    """
+    fin = np.isfinite(lam)
+    out = np.zeros(len(lam), bool)
+    out[fin] = (lam[fin].imag > 0) & (-lam[fin].real < 0.99 * np.abs(lam[fin]))
+    return out
+
+
+def _dense_eigs(system, speed):
+    M, D, K = (a.toarray() for a in system.matrices(speed))
+    C = D + speed * system.G.toarray()
+    n = system.n
+    A = np.block([[np.zeros((n, n)), np.eye(n)], [-K, -C]])
+    B = np.block([[np.eye(n), np.zeros((n, n))], [np.zeros((n, n)), M]])
+    r, c = equilibrate(A, B)
+    w, v = sla.eig(r[:, None] * A * c[None, :], r[:, None] * B * c[None, :])
+    return w, c[:n, None] * v[:n]
+
+
+def _sparse_eigs(system, speed, k, dyn=None):
+    dyn = dyn or system.dynamic_stiffness(speed)
+    n = system.n
+    sigma = 0.0
+    try:
+        dyn.factor(sigma)
+    except SolverError:  # free-free rotor: shift off the rigid-body modes
+        sigma = -1e-3 * np.sqrt(abs(system.K_R.diagonal()).max() / max(abs(system.M.diagonal()).max(), 1e-300))
+        dyn.factor(sigma)
+    def op(w):
+        w1, w2 = w[:n], w[n:]
+        a = -dyn.solve(sigma, dyn.mass_apply(w2 + sigma * w1) + dyn.damping_apply(w1))
+        return np.concatenate([a, w1 + sigma * a])
+
+    L = spla.LinearOperator((2 * n, 2 * n), matvec=op, dtype=complex)
+    k = min(k, 2 * n - 2)
+    theta, v = spla.eigs(L, k=k, which="LM", ncv=min(2 * n - 1, max(2 * k + 1, 20)), tol=1e-12)
+    lam = sigma + 1.0 / theta
+    return lam, v[:n]
+
+
+def modal_basis(system: RotorSystem, speed: float, size: int):
+    """Real basis of ``size`` undamped modes of (sym K(W), M) at ``speed``."""
+    M, _, K = system.matrices(speed)
+    Ks = 0.5 * (K + K.T)
+    size = min(size, system.n)
+    try:
+        if system.n <= 1500:
+            _, V = sla.eigh(Ks.toarray(), M.toarray(), subset_by_index=[0, size - 1])
+        else:
+            _, V = spla.eigsh(Ks.tocsc(), k=size, M=M.tocsc(), sigma=0.0)
+    except (np.linalg.LinAlgError, ValueError) as err:
+        raise SolverError(f"no modal basis for {system.name!r}: {err} (is a mass zero?)") from err
+    return V
+
+
+def _refine(dyn, lam, x, tol=1e-8, maxit=10):
+    """Newton / nonlinear inverse iteration on A(lam) x = 0 with c^H x = 1 (Ruhe 1973).
+
+    Converges quadratically; it stops once a step is below ``tol`` |lam|, which leaves
+    an error of order (tol)^2 |lam|.
+    """
+    c = x / np.vdot(x, x)
+    for it in range(1, maxit + 1):
+        z = dyn.solve(lam, dyn.derivative_apply(lam, x))
+        step = np.vdot(c, x) / np.vdot(c, z)
+        lam = lam - step
+        x = z / np.vdot(c, z)
+        if abs(step) <= tol * abs(lam):
+            return lam, x, it
+    return lam, x, -1
+
+
+def _projected_eigs(system, speed, k, basis):
+    dyn = system.dynamic_stiffness(speed)
+    V = basis
+    Mr = V.T @ dyn.mass_apply(V).real
+    Cr = V.T @ dyn.damping_apply(V).real
+    Kr = V.T @ dyn.stiffness_apply(V).real
+    nb = V.shape[1]
+    try:
+        Mi = np.linalg.inv(Mr)
+    except np.linalg.LinAlgError:
+        return None
+    A = np.block([[np.zeros((nb, nb)), np.eye(nb)], [-Mi @ Kr, -Mi @ Cr]])
+    w, y = np.linalg.eig(A)
+    osc = np.flatnonzero(_oscillatory(w))
+    osc = osc[np.argsort(w[osc].imag)][:k]
+    lams, vecs, its = [], [], []
+    for i in osc:
+        lam, x, it = _refine(dyn, w[i], V @ y[:nb, i])
+        lams.append(lam), vecs.append(x), its.append(it)
+    lams = np.array(lams)
+    if len(lams) > 1:
+        gap = np.abs(lams[:, None] - lams[None, :])
+        np.fill_diagonal(gap, np.inf)
+        if np.any(gap < 1e-8 * np.abs(lams)[:, None]) or min(its) < 0:
+            return None
+    return lams, np.array(vecs).T, max(its)
+
+
+def modes(system: RotorSystem, speed: float, n_modes: int = 12, method: str = "auto", basis=None) -> Modes:
+    """Lowest ``n_modes`` underdamped modes at spin speed ``speed`` (rad/s).
+
+    ``method``: "dense" (all eigenvalues of the 2n first-order pencil), "sparse"
+    (shift-invert Arnoldi about lam = 0 with banded LU; modes are complete up to
+    |lam| = the largest found, so modes with damping ratio above about 0.85 beyond the
+    window can be missed), "projected" (the quadratic problem projected on a basis of
+    undamped modes, then every eigenpair refined by Newton's method on the full
+    banded problem to 1e-12; falls back to "sparse" if refinement is ambiguous), or
+    "auto" (dense below 60 DOFs, else projected). Modes with a damping ratio of 0.99
+    or more count as overdamped and are not reported.
+    """
+    if not np.isfinite(speed) or speed < 0:
+        raise ModelError(f"speed={speed} rad/s must be finite and >= 0")
+    if n_modes < 1:
+        raise ModelError(f"n_modes={n_modes} must be >= 1")
+    if method == "auto":
+        method = "dense" if system.n < 60 else "projected"
+    diag = {}
+    if method == "projected":
+        if basis is None:
+            basis = modal_basis(system, speed, max(3 * n_modes, n_modes + 20))
+        out = _projected_eigs(system, speed, n_modes, basis)
+        if out is None or len(out[0]) < n_modes:
+            method, diag = "sparse", {"fallback": "projected refinement ambiguous"}
+        else:
+            lam, vec, its = out
+            diag = {"method": "projected", "basis": int(basis.shape[1]), "newton_iterations": int(its)}
+    if method == "dense":
+        lam, vec = _dense_eigs(system, speed)
+        diag = {"method": "dense"}
+    elif method == "sparse":
+        k = 2 * n_modes + 8
+        while True:
+            lam, vec = _sparse_eigs(system, speed, k)
+            wd = np.sort(lam[_oscillatory(lam)].imag)
+            if len(wd) >= n_modes and wd[n_modes - 1] <= 0.5 * np.abs(lam).max() or k >= 2 * system.n - 2:
+                break
+            k = min(2 * k, 2 * system.n - 2)
+        diag.update({"method": "sparse", "k": int(k), "radius": float(np.abs(lam).max())})
+    elif method != "projected":
+        raise ModelError(f"unknown method {method!r}; use auto, dense, sparse or projected")
+    keep = np.flatnonzero(_oscillatory(lam))
+    keep = keep[np.argsort(lam[keep].imag)][:n_modes]
+    lam, vec = lam[keep], vec[:, keep].T
+    ix, iy = _translation_index(system)
+    nrm = np.sqrt(np.sum(np.abs(vec[:, ix]) ** 2 + np.abs(vec[:, iy]) ** 2, axis=1))
+    vec = vec / np.where(nrm > 0, nrm, 1)[:, None]
+    whirl, ff, hf = whirl_measures(system, vec)
+    wn = np.abs(lam)
+    return Modes(
+        speed_rad_s=float(speed),
+        eigenvalues=_ro(lam),
+        wd_rad_s=_ro(lam.imag),
+        wn_rad_s=_ro(wn),
+        damping_ratio=_ro(-lam.real / wn),
+        whirl=whirl,
+        forward_fraction=_ro(ff),
+        horizontal_fraction=_ro(hf),
+        shapes=_ro(vec),
+        diagnostics=diag,
+    )
+
+
+def mac(a, b):
+    """Modal assurance criterion |a^H b|^2 / (|a|^2 |b|^2) between rows of a and b."""
+    num = np.abs(np.conj(a) @ b.T) ** 2
+    den = np.outer(np.sum(np.abs(a) ** 2, 1), np.sum(np.abs(b) ** 2, 1))
+    return num / np.where(den > 0, den, 1)
+
+
+def track_modes(mode_list, ix=None):
+    """Order modes across consecutive speeds so that column j is one physical mode.
+
+    Consecutive speeds are matched by the Hungarian assignment on 1 - MAC of the
+    translational shapes plus a small penalty on the relative frequency jump, so modes
+    keep their identity through crossings (where MAC tells them apart) and veerings.
+
+    Returns
+    -------
+    ndarray int (n_speeds, k)
+        ``perm[s, j]`` is the index in ``mode_list[s]`` of tracked mode j, or -1.
+    """
+    k = min(len(m.wd_rad_s) for m in mode_list)
+    ns = len(mode_list)
+    perm = np.full((ns, k), -1)
+    perm[0] = np.arange(k)
+    for s in range(1, ns):
+        prev, cur = mode_list[s - 1], mode_list[s]
+        a = prev.shapes[perm[s - 1]]
+        b = cur.shapes
+        if ix is not None:
+            a, b = a[:, ix], b[:, ix]
+        cost = 1.0 - mac(a, b)
+        fa = prev.wd_rad_s[perm[s - 1]][:, None]
+        fb = cur.wd_rad_s[None, :]
+        cost = cost + 0.2 * np.abs(fb - fa) / np.maximum(np.abs(fa), 1e-12)
+        r, c = linear_sum_assignment(cost)
+        perm[s, r] = c
+    return perm
+
+
+@dataclass(frozen=True)
+class Campbell:
+    """Campbell diagram: tracked damped modes against speed.
+
+    Attributes
+    ----------
+    speeds_rad_s : ndarray (ns,)
+    wd_rad_s, damping_ratio, forward_fraction, horizontal_fraction : ndarray (ns, k)
+        Column j is one tracked mode.
+    whirl : ndarray of str (ns, k)
+    critical_speeds : tuple of dict
+        Intersections of each tracked mode with the 1x line (speed_rad_s, speed_rpm,
+        mode, wd_rad_s, damping_ratio, whirl), linearly interpolated between speeds.
+    """
+
+    speeds_rad_s: np.ndarray
+    wd_rad_s: np.ndarray
+    damping_ratio: np.ndarray
+    forward_fraction: np.ndarray
+    horizontal_fraction: np.ndarray
+    whirl: np.ndarray
+    critical_speeds: tuple
+    machine: str = ""
+    diagnostics: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        ns, k = self.wd_rad_s.shape
+        return {
+            "machine": self.machine,
+            "speeds_rad_s": self.speeds_rad_s.tolist(),
+            "speeds_rpm": (self.speeds_rad_s * 30 / np.pi).tolist(),
+            "modes": [
+                {
+                    "mode": j,
+                    "wd_rad_s": self.wd_rad_s[:, j].tolist(),
+                    "damping_ratio": self.damping_ratio[:, j].tolist(),
+                    "whirl": self.whirl[:, j].tolist(),
+                    "forward_fraction": self.forward_fraction[:, j].tolist(),
+                    "horizontal_fraction": self.horizontal_fraction[:, j].tolist(),
+                }
+                for j in range(k)
+            ],
+            "critical_speeds": list(self.critical_speeds),
+        }
+
+
+def campbell_diagram(
+    system: RotorSystem, speeds, n_modes: int = 8, method: str = "auto", harmonic: float = 1.0, progress=None
+) -> Campbell:
+    """Campbell diagram over ``speeds`` (rad/s) with modes tracked by MAC.
+
+    Parameters
+    ----------
+    n_modes : int
+        Modes reported; a few more are computed and tracked so that modes moving into
+        the window keep their identity.
+    harmonic : float
+        Excitation order for the critical speeds (1 = synchronous).
+    """
+    speeds = np.atleast_1d(np.asarray(speeds, float))
+    if np.any(np.diff(speeds) <= 0):
+        raise ModelError("Campbell speeds must be strictly increasing")
+    extra = max(4, n_modes // 2)
+    nm = n_modes + extra
+    basis = None
+    if method in ("auto", "projected") and (method == "projected" or system.n >= 60):
+        basis = basis0 = modal_basis(system, float(np.median(speeds)), nm + 8)
+    mlist = []
+    for i, W in enumerate(speeds):
+        mlist.append(modes(system, W, nm, method, basis=basis))
+        if basis is not None:  # continuation: add the modes just found to the basis
+            X = mlist[-1].shapes.T
+            basis = np.linalg.qr(np.hstack([basis0, X.real, X.imag]))[0]
+        if progress is not None:
+            progress(i + 1, len(speeds))
+    ix = np.concatenate(_translation_index(system))
+    perm = track_modes(mlist, ix)
+    # report the n_modes lowest at the first speed, in that order
+    k = min(n_modes, perm.shape[1])
+    ns = len(speeds)
+
+    def gather(attr, fill=np.nan, dtype=float):
+        out = np.full((ns, k), fill, dtype=dtype)
+        for s in range(ns):
+            for j in range(k):
+                p = perm[s, j]
+                if p >= 0:
+                    out[s, j] = getattr(mlist[s], attr)[p]
+        return out
+
+    wd = gather("wd_rad_s")
+    zeta = gather("damping_ratio")
+    ff = gather("forward_fraction")
+    hf = gather("horizontal_fraction")
+    whirl = gather("whirl", "", object)
+    crit = []
+    for j in range(k):
+        g = wd[:, j] - harmonic * speeds
+        for s in range(ns - 1):
+            if np.isfinite(g[s]) and np.isfinite(g[s + 1]) and g[s] * g[s + 1] <= 0 and g[s] != g[s + 1]:
+                t = g[s] / (g[s] - g[s + 1])
+                W = speeds[s] + t * (speeds[s + 1] - speeds[s])
+                crit.append(
+                    {
+                        "mode": j,
+                        "speed_rad_s": float(W),
+                        "speed_rpm": float(W * 30 / np.pi),
+                        "wd_rad_s": float(wd[s, j] + t * (wd[s + 1, j] - wd[s, j])),
+                        "damping_ratio": float(zeta[s, j] + t * (zeta[s + 1, j] - zeta[s, j])),
+                        "whirl": whirl[s if t < 0.5 else s + 1, j],
+                    }
+                )
+    crit.sort(key=lambda c: c["speed_rad_s"])
+    return Campbell(
+        speeds_rad_s=_ro(speeds),
+        wd_rad_s=_ro(wd),
+        damping_ratio=_ro(zeta),
+        forward_fraction=_ro(ff),
+        horizontal_fraction=_ro(hf),
+        whirl=_ro(whirl),
+        critical_speeds=tuple(crit),
+        machine=system.name,
+        diagnostics={"method": mlist[0].diagnostics.get("method"), "tracked": int(perm.shape[1])},
+    )
+
+
+campbell = campbell_diagram  # short alias; ``model.campbell`` stays the module

@@ -1,0 +1,303 @@
+"""Hot-spot stability chart: threshold heat ratio against speed (Eckert et al., Fig. 9).
+
+With one heat ratio h and one q shared by the hot spots, the reduced problem reads
+
+    F(lam; h) x_T = [(lam I + Q) - h q (lam / W)^k S H(lam) K_R T] x_T = 0
+
+(h = p W/q, p W^2/q, p W^3/q for k = 0, 1, 2). A thermal mode is at its stability
+threshold when lam = i nu is purely imaginary: two real unknowns (nu, h) solved by
+Newton's method from the quasi-static estimate h* = 1 / Re G, nu - W = q Im G / Re G
+(THEORY.md section 6). The direction at threshold is the sign of nu - W.
+Modes are numbered per speed in order of rising threshold (mode 0 governs); modes
+that stay stable up to ``h_max`` have no threshold (NaN).
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg as sla
+
+from .errors import ModelError, SolverError
+from .system import RotorSystem
+from .thermal import MECHANISMS, ReducedProblem, _Q, _small_eig, mechanism_name, mechanism_order
+
+
+def _ro(a):
+    a = np.array(a)
+    a.setflags(write=False)
+    return a
+
+
+@dataclass(frozen=True)
+class StabilityChart:
+    """Thresholds h* per mechanism, speed and thermal mode.
+
+    Attributes
+    ----------
+    speeds_rad_s : ndarray (ns,)
+    mechanisms : tuple of str
+    h_star : ndarray (n_mech, ns, m)
+        Threshold heat ratio; NaN where the mode is stable for every h <= h_max.
+    omega_rad_s : ndarray (n_mech, ns, m)
+        Spiral rate nu - W at the threshold (rad/s): > 0 forward, < 0 backward.
+    shapes : ndarray complex (n_mech, ns, m, 2 n_hot)
+        Hot-spot shape x_T,HS at threshold (unit norm, largest entry real).
+    hotspots : tuple of str
+    q_per_s, h_max : float
+    diagnostics : dict
+    """
+
+    speeds_rad_s: np.ndarray
+    mechanisms: tuple
+    h_star: np.ndarray
+    omega_rad_s: np.ndarray
+    shapes: np.ndarray
+    hotspots: tuple
+    q_per_s: float
+    h_max: float
+    machine: str = ""
+    diagnostics: dict = field(default_factory=dict)
+
+    @property
+    def direction(self) -> np.ndarray:
+        """+1 forward, -1 backward, 0 no threshold; shape of ``h_star``."""
+        d = np.sign(self.omega_rad_s)
+        d[~np.isfinite(self.h_star)] = 0
+        return d.astype(int)
+
+    def governing(self, mechanism: str) -> np.ndarray:
+        """Lowest threshold per speed for ``mechanism`` (NaN where none)."""
+        i = self.mechanisms.index(mechanism_name(mechanism))
+        h = self.h_star[i]
+        return np.where(np.all(np.isnan(h), axis=1), np.nan, np.nanmin(np.where(np.isnan(h), np.inf, h), axis=1))
+
+    def to_dict(self) -> dict:
+        out = []
+        for a, mech in enumerate(self.mechanisms):
+            for s, w in enumerate(self.speeds_rad_s):
+                for j in range(self.h_star.shape[2]):
+                    h = self.h_star[a, s, j]
+                    ok = bool(np.isfinite(h))
+                    out.append(
+                        {
+                            "mechanism": mech,
+                            "speed_rad_s": float(w),
+                            "speed_rpm": float(w * 30 / np.pi),
+                            "mode": j,
+                            "h_star": float(h) if ok else None,
+                            "omega_rad_s": float(self.omega_rad_s[a, s, j]) if ok else None,
+                            "direction": ("forward" if self.omega_rad_s[a, s, j] > 0 else "backward") if ok else None,
+                            "hotspot_shape": [[float(v.real), float(v.imag)] for v in self.shapes[a, s, j]] if ok else None,
+                        }
+                    )
+        return {
+            "machine": self.machine,
+            "hotspots": list(self.hotspots),
+            "q_per_s": self.q_per_s,
+            "h_max": self.h_max,
+            "thresholds": out,
+        }
+
+    def to_pandas(self):
+        import pandas as pd
+
+        rows = self.to_dict()["thresholds"]
+        for r in rows:
+            r.pop("hotspot_shape")
+        return pd.DataFrame(rows)
+
+
+def _threshold_newton(prob: ReducedProblem, k, q, nu0, h0, x0, maxit=40, model=None):
+    """Newton in (nu, h) for F(i nu; h) x = 0 with nu, h real.
+
+    With ``model`` (a cheap lam -> (E, E') approximation) the iteration first converges
+    on the model, then continues on the exact E; usually one exact step confirms it.
+    """
+    W = prob.speed
+    m2 = len(prob.names) * 2
+    Q = _Q(W, np.full(m2, q))
+    I = np.eye(m2)
+    nu, h, x = float(nu0), float(h0), x0
+    exact = model is None
+    step = np.array([np.inf, np.inf])
+    for it in range(1, maxit + 1):
+        lam = 1j * nu
+        E, dE = prob.E(lam)[:2] if exact else model(lam)
+        lk = (lam / W) ** k
+        dlk = k * lam ** (k - 1) / W**k if k > 0 else 0.0
+        F = lam * I + Q - h * q * lk * E
+        mu, y, x = _small_eig(F, x)
+        yx = y.conj() @ x
+        dF_dlam = I - h * q * (dlk * E + lk * dE)
+        d_nu = 1j * (y.conj() @ dF_dlam @ x) / yx
+        d_h = (y.conj() @ (-q * lk * E) @ x) / yx
+        J = np.array([[d_nu.real, d_h.real], [d_nu.imag, d_h.imag]])
+        try:
+            step = np.linalg.solve(J, -np.array([mu.real, mu.imag]))
+        except np.linalg.LinAlgError:
+            return None
+        # keep nu near W: a thermal mode never leaves the neighbourhood of iW by more than W/2
+        scale = 1.0
+        while abs(nu + scale * step[0] - W) > 0.5 * W and scale > 1e-6:
+            scale *= 0.5
+        nu += scale * step[0]
+        h += scale * step[1]
+        if abs(step[0]) < 1e-12 * W and abs(step[1]) < 1e-9 * max(1.0, abs(h)):
+            if exact:
+                return nu, h, x, it
+            exact = True  # converged on the model: polish on the exact problem
+    # round-off floor: accept a stalled exact iteration whose steps are already tiny
+    if exact and abs(step[0]) < 1e-9 * W and abs(step[1]) < 1e-8 * max(1.0, abs(h)):
+        return nu, h, x, maxit
+    return None
+
+
+def thresholds_at(prob: ReducedProblem, mechanism: str, q: float = 1e-3, h_max: float = 1e4, taylor=True):
+    """Stability thresholds of every thermal mode at one speed.
+
+    Returns
+    -------
+    h_star, omega, shapes : ndarrays (m,), (m,), (m, 2 n_hot), sorted by h_star
+        (NaN for modes without a threshold up to ``h_max``), and a dict of diagnostics.
+    """
+    k = mechanism_order(mechanism)
+    W = prob.speed
+    m2 = 2 * len(prob.names)
+    m = m2 // 2
+    E0 = prob.E(1j * W)[0]
+    model = prob.taylor() if taylor else None
+    Q = _Q(W, np.full(m2, q))
+    # quasi-static: (iW I + Q) x = h q i^k E0 x  -> h eigenvalues, gamma = 1/h
+    hs, vs = sla.eig(1j * W * np.eye(m2) + Q, q * (1j**k) * E0)
+    fin = np.isfinite(hs) & (np.abs(hs) > 0)
+    idx = np.flatnonzero(fin)[np.argsort(np.abs(hs[fin]))][:m]
+    res_h, res_o, res_x, notes = [], [], [], []
+    for i in idx:
+        g = 1.0 / hs[i]
+        if g.real <= 0 or 1.0 / g.real > 10 * h_max:
+            notes.append("no quasi-static threshold")
+            continue
+        out = _threshold_newton(prob, k, q, W + q * g.imag / g.real, 1.0 / g.real, vs[:, i], model=model)
+        if out is None:
+            notes.append("newton failed")
+            continue
+        nu, h, x, it = out
+        if not (0 < h <= h_max):
+            continue
+        x = x / np.linalg.norm(x)
+        x = x * np.exp(-1j * np.angle(x[np.argmax(np.abs(x))]))
+        res_h.append(h), res_o.append(nu - W), res_x.append(x)
+    # one threshold per mode: drop duplicates the Newton runs may share
+    order = np.argsort(res_h)
+    h_out, o_out, x_out = [], [], []
+    for j in order:
+        if any(abs(res_h[j] - hh) < 1e-8 * hh and abs(res_o[j] - oo) < 1e-9 * W for hh, oo in zip(h_out, o_out)):
+            continue
+        h_out.append(res_h[j]), o_out.append(res_o[j]), x_out.append(res_x[j])
+    h_arr = np.full(m, np.nan)
+    o_arr = np.full(m, np.nan)
+    x_arr = np.zeros((m, m2), complex)
+    n = min(m, len(h_out))
+    h_arr[:n], o_arr[:n] = h_out[:n], o_out[:n]
+    if n:
+        x_arr[:n] = np.array(x_out[:n])
+    return h_arr, o_arr, x_arr, notes
+
+
+def _chart_rows(system, speeds, mechs, names, q, h_max, progress=None):
+    m = len(names)
+    H = np.full((len(speeds), len(mechs), m), np.nan)
+    O = np.full_like(H, np.nan)
+    X = np.zeros(H.shape + (2 * m,), complex)
+    nfact, notes = 0, {}
+    for s, W in enumerate(speeds):
+        try:
+            prob = ReducedProblem(system, W, names)
+        except SolverError as err:
+            notes[f"@{W:.6g}"] = str(err)
+            continue
+        for a, mech in enumerate(mechs):
+            try:
+                H[s, a], O[s, a], X[s, a], _ = thresholds_at(prob, mech, q, h_max)
+            except SolverError as err:
+                notes[f"{mech}@{W:.6g}"] = str(err)
+        nfact += prob.factorizations
+        if progress is not None:
+            progress(s + 1, len(speeds))
+    # (speed, mech, ...) -> (mech, speed, ...)
+    return H.swapaxes(0, 1), O.swapaxes(0, 1), X.swapaxes(0, 1), nfact, notes
+
+
+def stability_chart(
+    system: RotorSystem,
+    speeds,
+    mechanisms=tuple(MECHANISMS),
+    q: float = 1e-3,
+    h_max: float = 1e4,
+    hotspots=None,
+    progress=None,
+    workers: int = 1,
+) -> StabilityChart:
+    """Threshold heat ratio h* against speed for each mechanism and thermal mode.
+
+    Parameters
+    ----------
+    system : RotorSystem
+    speeds : array_like
+        Spin speeds, rad/s (> 0).
+    mechanisms : sequence of str
+        Any of "displacement", "velocity", "acceleration".
+    q : float
+        Shared dissipation rate, 1/s (thresholds depend on it only weakly).
+    h_max : float
+        Largest heat ratio searched; above it a mode counts as stable.
+    hotspots : sequence of str, optional
+        Active hot spots (default: all the machine declares).
+    progress : callable(done, total), optional
+    workers : int
+        Processes to spread the speeds over (fork start method; 1 = in process).
+
+    Returns
+    -------
+    StabilityChart
+    """
+    speeds = np.atleast_1d(np.asarray(speeds, float))
+    if np.any(~np.isfinite(speeds)) or np.any(speeds <= 0):
+        bad = speeds[~np.isfinite(speeds) | (speeds <= 0)][0]
+        raise ModelError(f"stability chart speed {bad} rad/s must be finite and > 0")
+    mechs = tuple(mechanism_name(m) for m in mechanisms)
+    names = [h.name for h in system.hotspots] if hotspots is None else list(hotspots)
+    m = len(names)
+    if m == 0:
+        raise ModelError(f"machine {system.name!r} declares no hot spots: no stability chart")
+    workers = max(1, min(int(workers), len(speeds)))
+    if workers > 1 and "fork" in mp.get_all_start_methods():
+        chunks = np.array_split(np.arange(len(speeds)), workers)
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("fork")) as pool:
+            futs = [pool.submit(_chart_rows, system, speeds[c], mechs, names, q, h_max) for c in chunks]
+            parts = []
+            for f in futs:
+                parts.append(f.result())
+                if progress is not None:
+                    progress(sum(len(p[0]) for p in parts), len(speeds))
+        H, O, X = (np.concatenate([p[i] for p in parts], axis=1) for i in range(3))
+        nfact = sum(p[3] for p in parts)
+        notes = {k: v for p in parts for k, v in p[4].items()}
+    else:
+        H, O, X, nfact, notes = _chart_rows(system, speeds, mechs, names, q, h_max, progress)
+    return StabilityChart(
+        speeds_rad_s=_ro(speeds),
+        mechanisms=mechs,
+        h_star=_ro(H),
+        omega_rad_s=_ro(O),
+        shapes=_ro(X),
+        hotspots=tuple(names),
+        q_per_s=float(q),
+        h_max=float(h_max),
+        machine=system.name,
+        diagnostics={"method": "reduced-newton", "factorizations": nfact, "failures": notes},
+    )

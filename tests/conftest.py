@@ -1,0 +1,43 @@
+"""Shared fixtures: the reference rotors copied from ../shared/fixtures (ROSS 2.3.0)."""
+
+import json
+from pathlib import Path
+
+import pytest
+
+from model.matrices import load_matrices
+from model.ross import read_ross
+from model.rotor import HotSpotSeat, assemble
+
+DATA = Path(__file__).parent / "data"
+
+
+def reference(name):
+    return json.loads((DATA / f"{name}.reference.json").read_text())
+
+
+def ross_system(name):
+    """A ROSS fixture rotor with the hot spots its hotspots.json declares."""
+    seats = []
+    hs_file = DATA / f"{name}.hotspots.json"
+    if hs_file.exists():
+        for hs, v in json.loads(hs_file.read_text())["hotspots"].items():
+            seats.append(HotSpotSeat(hs, v["z0"], v["z1"], v["diameter"], v["alpha_th"], node=v["node"]))
+    return assemble(read_ross(DATA / f"{name}.ross.toml", hotspots=seats))
+
+
+def matrix_system(name):
+    return load_matrices(DATA / f"{name}.matrices.npz")
+
+
+@pytest.fixture(scope="session")
+def systems():
+    cache = {}
+
+    def get(name, source):
+        key = (name, source)
+        if key not in cache:
+            cache[key] = ross_system(name) if source == "ross" else matrix_system(name)
+        return cache[key]
+
+    return get
