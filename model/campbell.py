@@ -20,12 +20,8 @@ from scipy.optimize import linear_sum_assignment
 
 from .errors import ModelError, SolverError
 from .system import RotorSystem, equilibrate
+from .system import _readonly as _ro
 
-
-def _ro(a):
-    a = np.array(a)
-    a.setflags(write=False)
-    return a
 
 
 @dataclass(frozen=True)
@@ -278,34 +274,45 @@ def mac(a, b):
     return num / np.where(den > 0, den, 1)
 
 
-def track_modes(mode_list, ix=None):
-    """Order modes across consecutive speeds so that column j is one physical mode.
+def track_modes(mode_list, ix=None, max_cost=0.6):
+    """Link modes across consecutive speeds into branches (column j = one physical mode).
 
     Consecutive speeds are matched by the Hungarian assignment on 1 - MAC of the
     translational shapes plus a small penalty on the relative frequency jump, so modes
-    keep their identity through crossings (where MAC tells them apart) and veerings.
+    keep their identity through crossings (where MAC tells them apart) and veerings. A
+    mode with no partner (cost above ``max_cost``) starts a new branch, so modes that
+    enter the frequency window at higher speed (heavily damped seal modes, say) are
+    kept rather than dropped; a branch that loses its partner ends.
 
     Returns
     -------
-    ndarray int (n_speeds, k)
-        ``perm[s, j]`` is the index in ``mode_list[s]`` of tracked mode j, or -1.
+    ndarray int (n_speeds, n_branches)
+        ``perm[s, j]`` is the index in ``mode_list[s]`` of branch j, or -1.
     """
-    k = min(len(m.wd_rad_s) for m in mode_list)
     ns = len(mode_list)
-    perm = np.full((ns, k), -1)
-    perm[0] = np.arange(k)
+    cols = [[i] for i in range(len(mode_list[0].wd_rad_s))]  # branch -> per-speed index
+    active = list(range(len(cols)))
     for s in range(1, ns):
         prev, cur = mode_list[s - 1], mode_list[s]
-        a = prev.shapes[perm[s - 1]]
-        b = cur.shapes
+        prev_idx = [cols[j][s - 1] for j in active]
+        a, b = prev.shapes[prev_idx], cur.shapes
         if ix is not None:
             a, b = a[:, ix], b[:, ix]
-        cost = 1.0 - mac(a, b)
-        fa = prev.wd_rad_s[perm[s - 1]][:, None]
-        fb = cur.wd_rad_s[None, :]
-        cost = cost + 0.2 * np.abs(fb - fa) / np.maximum(np.abs(fa), 1e-12)
+        fa = prev.wd_rad_s[prev_idx][:, None]
+        cost = 1.0 - mac(a, b) + 0.2 * np.abs(cur.wd_rad_s[None, :] - fa) / np.maximum(np.abs(fa), 1e-12)
         r, c = linear_sum_assignment(cost)
-        perm[s, r] = c
+        ok = cost[r, c] <= max_cost
+        for col in cols:
+            col.append(-1)
+        new_active = []
+        for jr, jc in zip(r[ok], c[ok]):
+            cols[active[jr]][s] = jc
+            new_active.append(active[jr])
+        for jc in sorted(set(range(len(cur.wd_rad_s))) - set(c[ok])):
+            cols.append([-1] * s + [jc])
+            new_active.append(len(cols) - 1)
+        active = new_active
+    perm = np.array(cols, int).T if cols else np.zeros((ns, 0), int)
     return perm
 
 
@@ -317,7 +324,9 @@ class Campbell:
     ----------
     speeds_rad_s : ndarray (ns,)
     wd_rad_s, damping_ratio, forward_fraction, horizontal_fraction : ndarray (ns, k)
-        Column j is one tracked mode.
+        Column j is one tracked mode (a branch); NaN where it is not among the modes
+        computed at that speed. Branches are kept when they are among the ``n_modes``
+        lowest at some speed.
     whirl : ndarray of str (ns, k)
     critical_speeds : tuple of dict
         Intersections of each tracked mode with the 1x line (speed_rad_s, speed_rpm,
@@ -345,7 +354,7 @@ class Campbell:
                     "mode": j,
                     "wd_rad_s": self.wd_rad_s[:, j].tolist(),
                     "damping_ratio": self.damping_ratio[:, j].tolist(),
-                    "whirl": self.whirl[:, j].tolist(),
+                    "whirl": [w or None for w in self.whirl[:, j].tolist()],
                     "forward_fraction": self.forward_fraction[:, j].tolist(),
                     "horizontal_fraction": self.horizontal_fraction[:, j].tolist(),
                 }
@@ -386,9 +395,11 @@ def campbell_diagram(
             progress(i + 1, len(speeds))
     ix = np.concatenate(_translation_index(system))
     perm = track_modes(mlist, ix)
-    # report the n_modes lowest at the first speed, in that order
-    k = min(n_modes, perm.shape[1])
+    # keep the branches that are among the n_modes lowest at some speed
     ns = len(speeds)
+    low = [j for j in range(perm.shape[1]) if np.any((perm[:, j] >= 0) & (perm[:, j] < n_modes))]
+    perm = perm[:, low]
+    k = perm.shape[1]
 
     def gather(attr, fill=np.nan, dtype=float):
         out = np.full((ns, k), fill, dtype=dtype)

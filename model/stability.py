@@ -23,13 +23,9 @@ import scipy.linalg as sla
 
 from .errors import ModelError, SolverError
 from .system import RotorSystem
+from .system import _readonly as _ro
 from .thermal import MECHANISMS, ReducedProblem, _Q, _small_eig, mechanism_name, mechanism_order
 
-
-def _ro(a):
-    a = np.array(a)
-    a.setflags(write=False)
-    return a
 
 
 @dataclass(frozen=True)

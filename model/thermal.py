@@ -34,6 +34,7 @@ import scipy.linalg as sla
 
 from .errors import ModelError, SolverError
 from .system import RotorSystem, equilibrate
+from .system import _readonly as _ro
 
 MECHANISMS = {"displacement": 0, "velocity": 1, "acceleration": 2}
 _ALIASES = {"a": "displacement", "b": "velocity", "c": "acceleration"}
@@ -96,11 +97,6 @@ def shared_heat_ratio(system: RotorSystem, speed: float, mechanism: str, h: floa
     p = h * q / speed ** (k + 1)
     return tuple(HeatInput(nm, mechanism_name(mechanism), q, p) for nm in names)
 
-
-def _ro(a):
-    a = np.array(a)
-    a.setflags(write=False)
-    return a
 
 
 @dataclass(frozen=True)

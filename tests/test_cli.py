@@ -251,7 +251,10 @@ def test_campbell_json_and_plot(capsys, tmp_path):
                       "--plot", str(png))
     assert doc["schema"] == "spiralwatch.model.campbell/1"
     assert doc["speeds_rpm"] == pytest.approx([0, 2500, 3600])
-    assert len(doc["modes"]) == 4
+    # branches: at least the 4 requested; modes entering the window later are extra branches
+    assert len(doc["modes"]) >= 4
+    for s in range(3):
+        assert sum(m["wd_rad_s"][s] is not None for m in doc["modes"]) >= 4
     assert {"wd_rad_s", "damping_ratio", "whirl", "horizontal_fraction"} <= set(doc["modes"][0])
     assert isinstance(doc["critical_speeds"], list)
     assert len(doc["at_rated"]["modes"]) == 4

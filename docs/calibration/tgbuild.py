@@ -1,0 +1,291 @@
+"""Parametrised machine-file generator for the turbogenerator models (tg450, tg1180).
+
+Shared by ``calibrate_tg450.py`` and ``make_tg1180.py``. ``build(params)`` returns the TOML
+text of one machine; ``load(params)`` assembles it (through a temporary file) so that a
+calibration can evaluate it in milliseconds. Everything is SI; speeds in rpm.
+
+Geometry (z from the DE coupling face, m); see docs/tg450.md for the public figures
+behind the numbers:
+
+    DE coupling | DE journal (DE bearing) | seal/fan shaft | end-winding shaft (retaining
+    ring) | rotor body | end-winding shaft | seal/fan shaft | NDE journal (NDE bearing) |
+    coupling flange | slip-ring shaft: SR1, SR2, radial fan | end journal (END bearing)
+
+The rotor body is an *equivalent section*: its full outer diameter with a material whose
+Young's modulus is ``body_E_factor`` times that of the forging (the winding slots take
+stiffness but not mass) and whose density ``body_rho`` carries the copper winding,
+insulation and wedges as distributed mass. Retaining rings with their end windings,
+fans, slip rings and couplings are rigid disks.
+
+Bearing coefficients are tabulated over speed with power laws about the rated speed
+(k ~ n^e_k, c ~ n^e_c), the usual trend of plain journal bearings (damping falling
+about as 1/n, cross-coupling growing with speed); tilting-pad bearings get no
+cross-coupling and a flatter speed dependence.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+TABLE_RPM = [600, 1200, 1800, 2400, 3000, 3300, 3600, 3900, 4200, 4800, 5400, 6000]
+
+
+# Calibrated parameters of the 450 MVA machine (written by calibrate_tg450.py --write).
+TG450 = {
+    "name": "tg450",
+    "description": "450 MVA 3600 rpm 2-pole H2-cooled generator rotor with slip-ring shaft "
+                   "(Eckert et al.), three journal bearings in free-standing pedestals",
+    "rated_rpm": 3600.0,
+    # --- generator rotor
+    "E": 206e9, "rho": 7850.0, "alpha_th": 12e-6,
+    "body_od": 1.10, "body_length": 5.8, "body_E_factor": 0.45, "body_rho": 7700.0,
+    "journal_od": 0.50, "journal_len": 0.60,
+    "shaft_end_od": 0.45, "shaft_end_len": 0.50,     # DE shaft end (coupling side)
+    "seal_od": 0.58, "seal_len": 0.90,              # H2 seal, fan hub
+    "ew_od": 0.75, "ew_len": 0.80,                  # under the retaining ring
+    "ring_mass": 3000.0, "ring_od": 1.10, "ring_id": 0.75,
+    "fan_mass": 500.0, "fan_od": 1.0,
+    "coupling_mass": 1200.0, "coupling_od": 0.9,
+    "flange_od": 0.65, "flange_len": 0.20,
+    # --- slip-ring shaft
+    "sr_od": 0.30, "sr_span": 2.8,                  # NDE bearing to END bearing
+    "sr1_pos": 0.75, "sr_pitch": 0.45,              # SR1 from NDE bearing; SR2 = SR1 + pitch
+    "ring_width": 0.20, "sr_ring_od": 0.42, "sr_ring_mass": 160.0,
+    "srfan_pos": 2.10, "srfan_mass": 250.0, "srfan_od": 0.80,
+    "end_journal_od": 0.25, "end_journal_len": 0.40, "stub_len": 0.20,
+    # --- bearings at rated speed (N/m, N s/m) and their speed exponents
+    "DE": {"kxx": 1.2e9, "kyy": 2.4e9, "kxy": 0.3e9, "kyx": -0.9e9, "cxx": 6e6, "cyy": 10e6,
+           "cxy": 1e6, "cyx": 1e6, "ek_xx": 0.1, "ek_yy": -0.2, "ek_x": 0.5, "ec": -1.0},
+    "NDE": {"kxx": 1.1e9, "kyy": 2.2e9, "kxy": 0.3e9, "kyx": -0.8e9, "cxx": 5e6, "cyy": 9e6,
+            "cxy": 1e6, "cyx": 1e6, "ek_xx": 0.1, "ek_yy": -0.2, "ek_x": 0.5, "ec": -1.0},
+    "END": {"kxx": 0.6e8, "kyy": 5e8, "kxy": 0.15e8, "kyx": -0.5e8, "cxx": 2e5, "cyy": 6e5,
+            "cxy": 0.0, "cyx": 0.0, "ek_xx": 0.0, "ek_yy": 0.2, "ek_x": 0.5, "ec": -1.0},
+    # --- pedestals (kg, N/m, N s/m)
+    "ped_DE": {"mx": 6000.0, "my": 6000.0, "kx": 1.5e9, "ky": 3e9, "cx": 1e6, "cy": 2e6},
+    "ped_NDE": {"mx": 6000.0, "my": 6000.0, "kx": 1.5e9, "ky": 3e9, "cx": 1e6, "cy": 2e6},
+    "ped_END": {"mx": 1200.0, "my": 1200.0, "kx": 1e8, "ky": 8e8, "cx": 1e5, "cy": 4e5},
+    "mesh": 0.2,
+    "notes": "",
+}
+
+
+def geometry(p):
+    """Axial stations of the model (m)."""
+    z = {}
+    z["shaft_end"] = (0.0, p["shaft_end_len"])
+    a = p["shaft_end_len"]
+    z["DE_journal"] = (a, a + p["journal_len"]); a += p["journal_len"]
+    z["DE_seal"] = (a, a + p["seal_len"]); a += p["seal_len"]
+    z["DE_ew"] = (a, a + p["ew_len"]); a += p["ew_len"]
+    z["body"] = (a, a + p["body_length"]); a += p["body_length"]
+    z["NDE_ew"] = (a, a + p["ew_len"]); a += p["ew_len"]
+    z["NDE_seal"] = (a, a + p["seal_len"]); a += p["seal_len"]
+    z["NDE_journal"] = (a, a + p["journal_len"]); a += p["journal_len"]
+    z["flange"] = (a, a + p["flange_len"]); a += p["flange_len"]
+    zDE = 0.5 * sum(z["DE_journal"])
+    zNDE = 0.5 * sum(z["NDE_journal"])
+    zEND = zNDE + p["sr_span"]
+    z["sr"] = (a, zEND - 0.5 * p["end_journal_len"])
+    z["end_journal"] = (z["sr"][1], z["sr"][1] + p["end_journal_len"])
+    z["stub"] = (z["end_journal"][1], z["end_journal"][1] + p["stub_len"])
+    z["bearings"] = {"DE": zDE, "NDE": zNDE, "END": zEND}
+    z["SR1"] = zNDE + p["sr1_pos"]
+    z["SR2"] = zNDE + p["sr1_pos"] + p["sr_pitch"]
+    z["srfan"] = zNDE + p["srfan_pos"]
+    return z
+
+
+def _f(v):
+    return f"{v:.6g}"
+
+
+def _table(b, rated):
+    """Speed table of one bearing from its rated values and power-law exponents."""
+    n = np.asarray(TABLE_RPM, float) / rated
+    out = {}
+    out["kxx"] = b["kxx"] * n ** b.get("ek_xx", 0.0)
+    out["kyy"] = b["kyy"] * n ** b.get("ek_yy", 0.0)
+    out["kxy"] = b.get("kxy", 0.0) * n ** b.get("ek_x", 0.0)
+    out["kyx"] = b.get("kyx", 0.0) * n ** b.get("ek_x", 0.0)
+    ec = b.get("ec", 0.0)
+    for c in ("cxx", "cyy", "cxy", "cyx"):
+        out[c] = b.get(c, 0.0) * n ** b.get("ec_" + c[1:], ec)
+    return out
+
+
+def _arr(vals):
+    vals = np.asarray(vals, float)
+    if np.all(vals == vals[0]):
+        return _f(vals[0])
+    return "[" + ", ".join(f"{v:.4g}" for v in vals) + "]"
+
+
+def build(p, header: str = "") -> str:
+    """TOML text of the machine described by the parameter dict ``p``."""
+    g = geometry(p)
+    L = []
+    w = L.append
+    for line in header.strip("\n").splitlines():
+        w(f"# {line}".rstrip())
+    w("")
+    w("[machine]")
+    w(f'name = "{p["name"]}"')
+    w(f'description = "{p["description"]}"')
+    w(f"rated_speed_rpm = {_f(p['rated_rpm'])}")
+    w("")
+    w("[materials.forging]  # rotor forging steel (NiCrMoV / 26NiCrMoV14-5 class)")
+    w(f"E = {_f(p['E'])}\npoisson = 0.3\nrho = {_f(p['rho'])}\nalpha_th = {_f(p['alpha_th'])}")
+    w("")
+    w("[materials.body]  # equivalent section of the slotted, wound body: reduced E, winding mass in rho")
+    w(f"E = {_f(p['E'] * p['body_E_factor'])}\npoisson = 0.3\nrho = {_f(p['body_rho'])}\nalpha_th = {_f(p['alpha_th'])}")
+    w("")
+    w("[mesh]")
+    w(f"max_element_length = {_f(p['mesh'])}")
+    secs = [
+        ("DE shaft end", "shaft_end", p["shaft_end_od"], "forging"),
+        ("DE journal", "DE_journal", p["journal_od"], "forging"),
+        ("DE seal and fan shaft", "DE_seal", p["seal_od"], "forging"),
+        ("DE end-winding shaft", "DE_ew", p["ew_od"], "forging"),
+        ("rotor body", "body", p["body_od"], "body"),
+        ("NDE end-winding shaft", "NDE_ew", p["ew_od"], "forging"),
+        ("NDE seal and fan shaft", "NDE_seal", p["seal_od"], "forging"),
+        ("NDE journal", "NDE_journal", p["journal_od"], "forging"),
+        ("coupling flange", "flange", p["flange_od"], "forging"),
+        ("slip-ring shaft", "sr", p["sr_od"], "forging"),
+        ("end journal", "end_journal", p["end_journal_od"], "forging"),
+        ("end stub", "stub", p["end_journal_od"], "forging"),
+    ]
+    for i, (nm, key, od, mat) in enumerate(secs):
+        z0, z1 = g[key]
+        w("")
+        w("[[shaft]]")
+        w(f'name = "{nm}"')
+        if i == 0:
+            w(f"z0 = {_f(z0)}")
+        w(f"length = {_f(z1 - z0)}")
+        w(f"od = {_f(od)}")
+        w(f'material = "{mat}"')
+
+    def disk_geom(nm, z, m, od, idd, width):
+        ip = m / 8 * (od**2 + idd**2)
+        idd_ = ip / 2 + m * width**2 / 12
+        w("")
+        w("[[disk]]")
+        w(f'name = "{nm}"\nz = {_f(z)}\nmass = {_f(m)}\nId = {_f(idd_)}\nIp = {_f(ip)}')
+
+    disk_geom("DE coupling", 0.0, p["coupling_mass"], p["coupling_od"], p["shaft_end_od"], 0.15)
+    disk_geom("DE fan", 0.5 * sum(g["DE_seal"]) + 0.2, p["fan_mass"], p["fan_od"], p["seal_od"], 0.1)
+    disk_geom("DE retaining ring + end winding", 0.5 * sum(g["DE_ew"]), p["ring_mass"], p["ring_od"], p["ring_id"], p["ew_len"])
+    disk_geom("NDE retaining ring + end winding", 0.5 * sum(g["NDE_ew"]), p["ring_mass"], p["ring_od"], p["ring_id"], p["ew_len"])
+    disk_geom("NDE fan", 0.5 * sum(g["NDE_seal"]) - 0.2, p["fan_mass"], p["fan_od"], p["seal_od"], 0.1)
+    ring_half = 0.5 * p["ring_width"]
+    disk_geom("slip ring 1", g["SR1"], p["sr_ring_mass"], p["sr_ring_od"], p["sr_od"], p["ring_width"])
+    disk_geom("slip ring 2", g["SR2"], p["sr_ring_mass"], p["sr_ring_od"], p["sr_od"], p["ring_width"])
+    disk_geom("slip-ring fan", g["srfan"], p["srfan_mass"], p["srfan_od"], p["sr_od"], 0.1)
+    rated = p["rated_rpm"]
+    for nm in ("DE", "NDE", "END"):
+        b = p[nm]
+        t = _table(b, rated)
+        w("")
+        w(f"[[bearing]]  # {b.get('kind', 'plain journal bearing')}")
+        w(f'name = "{nm}"\nz = {_f(g["bearings"][nm])}')
+        w("speeds_rpm = [" + ", ".join(str(int(s)) for s in TABLE_RPM) + "]")
+        for c in ("kxx", "kxy", "kyx", "kyy", "cxx", "cxy", "cyx", "cyy"):
+            w(f"{c} = {_arr(t[c])}")
+        pd = p["ped_" + nm]
+        w("")
+        w("[bearing.pedestal]")
+        w(f"mx = {_f(pd['mx'])}\nmy = {_f(pd['my'])}\nkx = {_f(pd['kx'])}\nky = {_f(pd['ky'])}\ncx = {_f(pd['cx'])}\ncy = {_f(pd['cy'])}")
+    for nm in ("SR1", "SR2"):
+        w("")
+        w("[[hotspot]]  # brush track of the slip ring; deflection from the NDE-END line")
+        w(f'name = "{nm}"\nz0 = {_f(g[nm] - ring_half)}\nz1 = {_f(g[nm] + ring_half)}\ndiameter = {_f(p["sr_ring_od"])}')
+    probes = []
+    for nm in ("DE", "NDE", "END"):
+        zb = g["bearings"][nm]
+        probes.append((f"{nm} X", zb, 45, nm, None))
+        probes.append((f"{nm} Y", zb, 135, nm, None))
+    probes.append(("NDE H", g["bearings"]["NDE"], 0, "NDE", None))
+    probes.append(("DE pedestal H", None, 0, "DE", "pedestal"))
+    for nm, z, ang, brg, target in probes:
+        w("")
+        w("[[probe]]")
+        w(f'name = "{nm}"')
+        if z is not None:
+            w(f"z = {_f(z)}")
+        w(f"angle_deg = {ang}")
+        w(f'bearing = "{brg}"')
+        if target:
+            w(f'target = "{target}"')
+    return "\n".join(L) + "\n"
+
+
+def load(p):
+    """Assemble the machine of ``p`` (via a temporary TOML file)."""
+    from model.machinefile import load_machine_file
+    from model.rotor import assemble
+
+    with tempfile.TemporaryDirectory() as d:
+        f = Path(d) / f"{p['name']}.toml"
+        f.write_text(build(p))
+        return assemble(load_machine_file(f))
+
+
+def variant(p, **changes):
+    q = copy.deepcopy(p)
+    for k, v in changes.items():
+        if isinstance(v, dict) and isinstance(q.get(k), dict):
+            q[k].update(v)
+        else:
+            q[k] = v
+    return q
+
+
+# ------------------------------------------------------------------ mode classification
+
+def energy_fractions(system, m, z_split):
+    """Kinetic-energy shares (GEN shaft, SR shaft, pedestals) of each mode of ``m``."""
+    z = system.nodes_z
+    nr = system.rotor_dofs
+    Mx = system.M @ m.shapes.T  # (n, k)
+    e = np.real(np.conj(m.shapes.T) * Mx)  # (n, k) per-DOF share (rotations included)
+    node = np.repeat(np.arange(len(z)), 4)
+    gen = e[:nr][z[node] <= z_split].sum(0)
+    sr = e[:nr][z[node] > z_split].sum(0)
+    ped = e[nr:].sum(0)
+    tot = gen + sr + ped
+    return np.stack([gen / tot, sr / tot, ped / tot], axis=1)
+
+
+def classify(system, m, body, z_split):
+    """Label each mode of ``m`` (a model.Modes): "GEN1h", "GEN2v", "SRh", "PEDv", ...
+
+    By kinetic energy: "SR" when the slip-ring shaft (z > ``z_split``) carries the largest
+    share, "PED" when the pedestals do, else "GEN" with order 1 (U shape: the body's
+    quarter points move in phase) or 2 (S shape: in opposition); "h" when
+    horizontal_fraction > 0.5, else "v". ``body`` = (z0, z1) of the rotor body.
+    """
+    z = system.nodes_z
+    X = m.shapes[:, 0 : 4 * len(z) : 4]
+    Y = m.shapes[:, 1 : 4 * len(z) : 4]
+    fr = energy_fractions(system, m, z_split)
+    qa = int(np.argmin(np.abs(z - (0.75 * body[0] + 0.25 * body[1]))))
+    qb = int(np.argmin(np.abs(z - (0.25 * body[0] + 0.75 * body[1]))))
+    out = []
+    for i in range(len(m.wd_rad_s)):
+        d = "h" if m.horizontal_fraction[i] > 0.5 else "v"
+        u = X[i] if d == "h" else Y[i]
+        u = (u * np.exp(-1j * np.angle(u[np.argmax(np.abs(u))]))).real
+        top = int(np.argmax(fr[i]))
+        if top == 1:
+            out.append("SR" + d)
+        elif top == 2:
+            out.append("PED" + d)
+        else:
+            out.append(("GEN1" if u[qa] * u[qb] > 0 else "GEN2") + d)
+    return out
