@@ -121,6 +121,11 @@ class ThermalModes:
         1x phasors z = c^T x of the mode's rotor response at the probes (THEORY.md
         section 7 convention, z = (A_pp/2) exp(-i phase_lag)), scaled so the largest is 1.
     hotspots, probes : tuple of str
+    loop_gain : ndarray complex (m,)
+        Quasi-static loop gain G_k of each mode (THEORY.md section 6): with one
+        mechanism and one q for all active hot spots, lambda_T - iW ~ q (-1 + h G_k),
+        G_k = 1 / h_j from (iW I + Q) x = h q i^k S H(iW) K_R T x. Threshold
+        ~ 1 / Re G_k, forward where Im G_k > 0. NaN when mechanisms or q differ.
     diagnostics : dict
         method, iterations, residual, factorisations, selection measure.
     """
@@ -136,6 +141,7 @@ class ThermalModes:
     hotspots: tuple
     probes: tuple
     inputs: tuple
+    loop_gain: np.ndarray | None = None
     diagnostics: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
@@ -150,6 +156,8 @@ class ThermalModes:
                     "period_s": float(self.period_s[i]) if np.isfinite(self.period_s[i]) else None,
                     "direction": self.direction[i],
                     "growing": bool(self.alpha_per_s[i] > 0),
+                    "loop_gain": None if self.loop_gain is None or not np.isfinite(self.loop_gain[i])
+                    else [float(self.loop_gain[i].real), float(self.loop_gain[i].imag)],
                     "hotspot_shape": [[float(v.real), float(v.imag)] for v in self.hotspot_shape[i]],
                     "probe_phasors": {
                         p: [float(v.real), float(v.imag)] for p, v in zip(self.probes, self.probe_phasors[i])
@@ -191,6 +199,26 @@ def _Q(speed, q):
     return Q
 
 
+def _mode_loop_gains(system, speed, inputs, xT):
+    """Quasi-static G_k per mode, matched to the modes by their hot-spot shapes."""
+    mechs = {mechanism_order(h.mechanism) for h in inputs}
+    qs = {h.q for h in inputs}
+    if len(mechs) != 1 or len(qs) != 1 or speed <= 0:
+        return np.full(len(xT), np.nan + 0j)
+    k, q = mechs.pop(), qs.pop()
+    E0 = ReducedProblem(system, speed, [h.hotspot for h in inputs]).E(1j * speed, derivative=False)[0]
+    m2 = E0.shape[0]
+    hs, vs = sla.eig(1j * speed * np.eye(m2) + _Q(speed, np.full(m2, q)), q * (1j**k) * E0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        gam = np.where(np.isfinite(hs) & (hs != 0), 1.0 / hs, 0.0)
+    out = np.full(len(xT), np.nan + 0j)
+    for i, x in enumerate(xT):
+        score = np.abs(vs.conj().T @ x) / (np.linalg.norm(vs, axis=0) * np.linalg.norm(x))
+        score[gam == 0] = -1
+        out[i] = gam[int(np.argmax(score))]
+    return out
+
+
 def _finish(system, speed, lam, xT, x_rotor, inputs, diagnostics):
     order = np.argsort(-lam.real)
     lam, xT, x_rotor = lam[order], xT[order], x_rotor[order]
@@ -222,6 +250,7 @@ def _finish(system, speed, lam, xT, x_rotor, inputs, diagnostics):
         hotspots=tuple(h.hotspot for h in inputs),
         probes=tuple(p.name for p in system.probes),
         inputs=tuple(inputs),
+        loop_gain=_ro(_mode_loop_gains(system, speed, inputs, xT)),
         diagnostics=diagnostics,
     )
 

@@ -1065,8 +1065,25 @@ def _error(message: str) -> None:
     sys.stderr.write(f"{PROG}: error: {message}\n")
 
 
+# Command modules outside this file register themselves with @command on import; one
+# module per command family keeps one author per file.
+PLUGINS = ("monitor.cmd_data", "monitor.cmd_simulate", "monitor.cmd_track")
+
+
+def _load_plugins():
+    import importlib
+
+    for name in PLUGINS:
+        try:
+            importlib.import_module(name)
+        except ModuleNotFoundError as err:
+            if err.name != name:  # a missing dependency inside the plugin is a real error
+                raise
+
+
 def main(argv=None) -> int:
     """Entry point of the ``spiralwatch`` console script; returns the exit code."""
+    _load_plugins()
     parser = build_parser()
     try:
         args = parser.parse_args(argv)

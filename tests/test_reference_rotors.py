@@ -108,3 +108,14 @@ def test_stability_thresholds(systems, name, source, rtol):
             assert np.isnan(got), t
         else:
             assert got == pytest.approx(t["h_star"], rel=rtol), t
+
+
+def test_mode_loop_gains_predict_thresholds_with_two_hot_spots(systems):
+    """h* ~ 1 / Re G_k per thermal mode (quasi-static) for two hot spots at once."""
+    system = systems("overhung_sr", "matrices")
+    W = 500.0
+    chart = stability_chart(system, [W], ["displacement"])
+    modes = thermal_modes(system, W, shared_heat_ratio(system, W, "displacement", 0.1))
+    predicted = np.sort([1 / g.real for g in modes.loop_gain if g.real > 0])
+    exact = np.sort(chart.h_star[0, 0][np.isfinite(chart.h_star[0, 0])])
+    np.testing.assert_allclose(predicted, exact, rtol=0.02)

@@ -63,8 +63,10 @@ def test_quasi_static_closed_form_is_close_for_small_q(jeff, mechanism):
     system, crit = jeff
     W, q, h = 0.7 * crit, 1e-4, 0.5
     G = loop_gains(system, W, mechanism)["disk"]
-    lam = thermal_modes(system, W, shared_heat_ratio(system, W, mechanism, h, q)).eigenvalues[0]
+    modes = thermal_modes(system, W, shared_heat_ratio(system, W, mechanism, h, q))
+    lam = modes.eigenvalues[0]
     assert abs((lam - 1j * W) - q * (-1 + h * G)) < 1e-3 * q * abs(h * G)
+    assert modes.loop_gain[0] == pytest.approx(G, rel=1e-9)  # one hot spot: the same G_k
 
 
 # THEORY.md section 6 / Eckert et al. Table 3 (Jeffcott-like rotor, hot spot at the disk)

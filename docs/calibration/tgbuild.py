@@ -35,43 +35,79 @@ import numpy as np
 TABLE_RPM = [600, 1200, 1800, 2400, 3000, 3300, 3600, 3900, 4200, 4800, 5400, 6000]
 
 
-# Calibrated parameters of the 450 MVA machine (written by calibrate_tg450.py --write).
+# Calibrated parameters of the 450 MVA machine (calibrate_tg450.py --fit prints them;
+# paste them here to ship a refit).
 TG450 = {
     "name": "tg450",
     "description": "450 MVA 3600 rpm 2-pole H2-cooled generator rotor with slip-ring shaft "
-                   "(Eckert et al.), three journal bearings in free-standing pedestals",
+                   "(Eckert et al.), three plain journal bearings in free-standing pedestals",
     "rated_rpm": 3600.0,
     # --- generator rotor
     "E": 206e9, "rho": 7850.0, "alpha_th": 12e-6,
-    "body_od": 1.10, "body_length": 5.8, "body_E_factor": 0.45, "body_rho": 7700.0,
+    "body_od": 1.10, "body_length": 5.8, "body_E_factor": 0.42, "body_rho": 7700.0,
     "journal_od": 0.50, "journal_len": 0.60,
     "shaft_end_od": 0.45, "shaft_end_len": 0.50,     # DE shaft end (coupling side)
-    "seal_od": 0.58, "seal_len": 0.90,              # H2 seal, fan hub
-    "ew_od": 0.75, "ew_len": 0.80,                  # under the retaining ring
+    "seal_od": 0.50, "seal_len": 1.10,              # H2 seal, fan hub
+    "ew_od": 0.62, "ew_len": 1.00,                  # under the retaining ring
     "ring_mass": 3000.0, "ring_od": 1.10, "ring_id": 0.75,
     "fan_mass": 500.0, "fan_od": 1.0,
     "coupling_mass": 1200.0, "coupling_od": 0.9,
     "flange_od": 0.65, "flange_len": 0.20,
     # --- slip-ring shaft
-    "sr_od": 0.30, "sr_span": 2.8,                  # NDE bearing to END bearing
+    "sr_od": 0.28, "sr_span": 2.8,                  # NDE bearing to END bearing
     "sr1_pos": 0.75, "sr_pitch": 0.45,              # SR1 from NDE bearing; SR2 = SR1 + pitch
     "ring_width": 0.20, "sr_ring_od": 0.42, "sr_ring_mass": 160.0,
     "srfan_pos": 2.10, "srfan_mass": 250.0, "srfan_od": 0.80,
     "end_journal_od": 0.25, "end_journal_len": 0.40, "stub_len": 0.20,
     # --- bearings at rated speed (N/m, N s/m) and their speed exponents
-    "DE": {"kxx": 1.2e9, "kyy": 2.4e9, "kxy": 0.3e9, "kyx": -0.9e9, "cxx": 6e6, "cyy": 10e6,
-           "cxy": 1e6, "cyx": 1e6, "ek_xx": 0.1, "ek_yy": -0.2, "ek_x": 0.5, "ec": -1.0},
-    "NDE": {"kxx": 1.1e9, "kyy": 2.2e9, "kxy": 0.3e9, "kyx": -0.8e9, "cxx": 5e6, "cyy": 9e6,
-            "cxy": 1e6, "cyx": 1e6, "ek_xx": 0.1, "ek_yy": -0.2, "ek_x": 0.5, "ec": -1.0},
-    "END": {"kxx": 0.6e8, "kyy": 5e8, "kxy": 0.15e8, "kyx": -0.5e8, "cxx": 2e5, "cyy": 6e5,
+    "DE": {"kxx": 1.34e9, "kyy": 4.3e9, "kxy": 0.08e9, "kyx": -0.15e9, "cxx": 2.8e6, "cyy": 3.1e6,
+           "cxy": 0.0, "cyx": 0.0, "ek_xx": 0.1, "ek_yy": -0.2, "ek_x": 0.5, "ec": -1.0},
+    "NDE": {"kxx": 1.24e9, "kyy": 5.1e9, "kxy": 0.08e9, "kyx": -0.15e9, "cxx": 2.8e6, "cyy": 2.8e6,
+            "cxy": 0.0, "cyx": 0.0, "ek_xx": 0.1, "ek_yy": -0.2, "ek_x": 0.5, "ec": -1.0},
+    "END": {"kxx": 7.8e7, "kyy": 6.7e8, "kxy": 0.1e8, "kyx": -0.3e8, "cxx": 1.5e5, "cyy": 1.9e5,
             "cxy": 0.0, "cyx": 0.0, "ek_xx": 0.0, "ek_yy": 0.2, "ek_x": 0.5, "ec": -1.0},
     # --- pedestals (kg, N/m, N s/m)
-    "ped_DE": {"mx": 6000.0, "my": 6000.0, "kx": 1.5e9, "ky": 3e9, "cx": 1e6, "cy": 2e6},
-    "ped_NDE": {"mx": 6000.0, "my": 6000.0, "kx": 1.5e9, "ky": 3e9, "cx": 1e6, "cy": 2e6},
-    "ped_END": {"mx": 1200.0, "my": 1200.0, "kx": 1e8, "ky": 8e8, "cx": 1e5, "cy": 4e5},
+    "ped_DE": {"mx": 6000.0, "my": 6000.0, "kx": 1.37e9, "ky": 4.9e9, "cx": 1e6, "cy": 2e6},
+    "ped_NDE": {"mx": 6000.0, "my": 6000.0, "kx": 1.56e9, "ky": 6.4e9, "cx": 1e6, "cy": 2e6},
+    "ped_END": {"mx": 1500.0, "my": 1500.0, "kx": 1.2e9, "ky": 2.0e9, "cx": 2e5, "cy": 2e5},
     "mesh": 0.2,
-    "notes": "",
 }
+
+
+def tg450_modified(p):
+    """The paper's fix: five-pad tilting-pad bearings, load between pads, at NDE and END.
+
+    A 5-pad LBP bearing is nearly isotropic, has negligible cross-coupling and a stiffness
+    set by the preload rather than by the Sommerfeld number (flat speed dependence).
+    """
+    q = copy.deepcopy(p)
+    q["name"] = p["name"] + "-modified"
+    q["description"] = p["description"].replace("three plain journal bearings",
+                                                "plain DE bearing, five-pad tilting-pad NDE and END bearings")
+    q["NDE"] = {"kind": "five-pad tilting-pad bearing, load between pads",
+                "kxx": 3.5e9, "kyy": 4.0e9, "cxx": 2.5e6, "cyy": 2.8e6,
+                "ek_xx": 0.15, "ek_yy": 0.1, "ec": -0.3}
+    q["END"] = {"kind": "five-pad tilting-pad bearing, load between pads",
+                "kxx": 6e8, "kyy": 7e8, "cxx": 1.5e5, "cyy": 1.7e5,
+                "ek_xx": 0.15, "ek_yy": 0.1, "ec": -0.3}
+    return q
+
+
+HEADER_450 = """450 MVA, 3600 rpm two-pole hydrogen-cooled turbogenerator rotor with slip-ring shaft,
+modelled after Eckert et al. (spiral vibration case history): GEN rotor on DE and NDE
+bearings, slip-ring shaft (SR1, SR2, radial fan) between NDE and END bearing, three plain
+journal bearings in free-standing pedestals (mass-spring-damper per direction).
+GENERATED by docs/calibration/calibrate_tg450.py --write (parameters in
+docs/calibration/tgbuild.py); edit those, not this file. Paper vs model: docs/tg450.md.
+Rotor body: equivalent section (full 1.10 m OD, E reduced by body_E_factor for the winding
+slots, winding mass carried in the density). Probes: relative shaft X/Y at 45/135 deg at
+every bearing, relative shaft horizontal at NDE (paper Fig. 2b/3), DE pedestal horizontal
+absolute (paper Fig. 2a)."""
+
+HEADER_450M = """tg450 with the paper's fix (Eckert et al., section 4.5): five-pad tilting-pad bearings
+(load between pads) at the NDE and END bearing: stiffer horizontally, no cross-coupling;
+the horizontal slip-ring mode moves well above rated speed. Everything else as tg450.
+GENERATED by docs/calibration/calibrate_tg450.py --write; see docs/tg450.md."""
 
 
 def geometry(p):
@@ -192,7 +228,7 @@ def build(p, header: str = "") -> str:
         b = p[nm]
         t = _table(b, rated)
         w("")
-        w(f"[[bearing]]  # {b.get('kind', 'plain journal bearing')}")
+        w(f"[[bearing]]  # {b.get('kind', 'plain (two-lobe) journal bearing')}")
         w(f'name = "{nm}"\nz = {_f(g["bearings"][nm])}')
         w("speeds_rpm = [" + ", ".join(str(int(s)) for s in TABLE_RPM) + "]")
         for c in ("kxx", "kxy", "kyx", "kyy", "cxx", "cxy", "cyx", "cyy"):

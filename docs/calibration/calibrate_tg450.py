@@ -1,0 +1,213 @@
+"""Calibrate the 450 MVA turbogenerator model (tg450) against Eckert et al., Table 2.
+
+Run from the repository root::
+
+    .venv/bin/python docs/calibration/calibrate_tg450.py            # evaluate, print residuals
+    .venv/bin/python docs/calibration/calibrate_tg450.py --fit      # refit (about 1-2 min)
+    .venv/bin/python docs/calibration/calibrate_tg450.py --fit --write   # refit and write TOMLs
+
+Without ``--write`` nothing under model/machines is touched. ``--write`` writes
+model/machines/tg450.toml and tg450-modified.toml from the parameters (the fitted ones
+with ``--fit``, else those stored in ``tgbuild.TG450``).
+
+Fit: scipy.optimize.least_squares (trust-region reflective) on the log of the adjusted
+parameters (``FIT`` below, with bounds that keep every value plausible for the class of
+machine), with a weak pull (weight 0.05 per e-fold) toward the starting values so
+that the under-determined directions stay put.
+
+Targets (residual = error / scale):
+* the six modes of Table 2 at 3600 rpm: frequency error / 1 %, damping-ratio error /
+  (half the tolerance max(30 % relative, 1 percentage point));
+* horizontal SR mode at 3310 rpm (its critical speed): frequency 55.17 Hz (/ 1 %) and
+  damping ratio 20 % (/ 3 points);
+* every rotor mode at 1000-6000 rpm stable with damping ratio >= 0.2 % (penalty).
+
+Modes are identified by shape (``tgbuild.classify``): the slip-ring shaft mode is the
+h (v) mode with the largest kinetic-energy share on the slip-ring shaft; GEN 1st /
+2nd bending are the lowest generator modes with U / S shape over the body.
+
+The thermal deflections (2.8 / 3.2 um/K) are set by the seat geometry, not fitted:
+``sr1_pos``, ``sr_pitch``, ``ring_width`` and ``sr_ring_od`` (see docs/tg450.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parents[1]
+sys.path.insert(0, str(HERE))
+sys.path.insert(0, str(ROOT))
+
+import tgbuild as tb  # noqa: E402
+from model import modes  # noqa: E402
+
+RPM = np.pi / 30
+
+TABLE2 = {  # label: (Hz, damping ratio)
+    "GEN1h": (9.99, 0.005), "GEN1v": (10.75, 0.003),
+    "GEN2h": (26.57, 0.038), "GEN2v": (30.02, 0.002),
+    "SRh": (55.19, 0.154), "SRv": (82.35, 0.025),
+}
+CRIT = (3310.0, 55.17, 0.20)  # rpm, Hz, damping ratio of the h SR mode at its critical speed
+UM_PER_K = {"SR1": (2.8, 2.9), "SR2": (3.2, 3.3)}
+
+# adjusted parameters: (path, lower, upper)   -- all fitted on a log scale
+FIT = [
+    (("body_E_factor",), 0.25, 0.8),
+    (("ew_od",), 0.55, 0.75),
+    (("DE", "kxx"), 3e8, 5e9), (("DE", "kyy"), 5e8, 1e10),
+    (("DE", "cxx"), 5e5, 2e7), (("DE", "cyy"), 5e5, 2e7),
+    (("NDE", "kxx"), 3e8, 5e9), (("NDE", "kyy"), 5e8, 1e10),
+    (("NDE", "cxx"), 5e5, 2e7), (("NDE", "cyy"), 5e5, 2e7),
+    (("END", "kxx"), 1e7, 1e9), (("END", "kyy"), 1e8, 3e9),
+    (("END", "cxx"), 3e4, 2e6), (("END", "cyy"), 3e4, 2e6),
+    (("ped_DE", "kx"), 5e8, 1e10), (("ped_DE", "ky"), 5e8, 2e10),
+    (("ped_NDE", "kx"), 5e8, 1e10), (("ped_NDE", "ky"), 5e8, 2e10),
+    (("ped_END", "kx"), 2e8, 5e9), (("ped_END", "ky"), 2e8, 5e9),
+    (("sr_od",), 0.25, 0.35),
+]
+
+
+def get(p, path):
+    for k in path[:-1]:
+        p = p[k]
+    return p[path[-1]]
+
+
+def put(p, path, v):
+    for k in path[:-1]:
+        p = p[k]
+    p[path[-1]] = float(v)
+
+
+def pick(system, m, p):
+    """Indices of the Table 2 modes in ``m`` (None if absent)."""
+    g = tb.geometry(p)
+    lab = tb.classify(system, m, g["body"], g["flange"][1])
+    fr = tb.energy_fractions(system, m, g["flange"][1])
+    out = {}
+    for key in ("GEN1h", "GEN1v", "GEN2h", "GEN2v"):
+        idx = [i for i, lb in enumerate(lab) if lb == key]
+        out[key] = idx[0] if idx else None
+    for d in "hv":
+        idx = [i for i in range(len(lab)) if (m.horizontal_fraction[i] > 0.5) == (d == "h")]
+        out["SR" + d] = max(idx, key=lambda i: fr[i, 1]) if idx else None
+    return out
+
+
+def evaluate(p, stab_speeds=(1000, 2000, 3000, 4000, 5000, 6000)):
+    """Model numbers of every target."""
+    s = tb.load(p)
+    m = modes(s, 3600 * RPM, 16)
+    idx = pick(s, m, p)
+    res = {"modes": {}, "labels": idx}
+    for key in TABLE2:
+        i = idx[key]
+        res["modes"][key] = (float(m.wd_hz[i]), float(m.damping_ratio[i])) if i is not None else (np.nan, np.nan)
+    mc = modes(s, CRIT[0] * RPM, 16)
+    i = pick(s, mc, p)["SRh"]
+    res["crit"] = (float(mc.wd_hz[i]), float(mc.damping_ratio[i]))
+    res["min_zeta"] = min(float(modes(s, n * RPM, 16).damping_ratio.min()) for n in stab_speeds)
+    res["um_per_K"] = {h.name: tuple(float(v) for v in h.um_per_K) for h in s.hotspots}
+    res["n_below_SRh"] = int(np.sum(m.wd_hz < res["modes"]["SRh"][0] - 1e-9))
+    return res
+
+
+def residuals(p, x=None, x0=None):
+    e = evaluate(p)
+    r = []
+    for key, (f, z) in TABLE2.items():
+        fm, zm = e["modes"][key]
+        if not np.isfinite(fm):
+            r += [10.0, 10.0]
+            continue
+        r.append((fm - f) / f / 0.01)
+        r.append((zm - z) / (0.5 * max(0.3 * z, 0.01)))
+    r.append((e["crit"][0] - CRIT[1]) / CRIT[1] / 0.01)
+    r.append((e["crit"][1] - CRIT[2]) / 0.03)
+    r.append(max(0.0, 0.002 - e["min_zeta"]) / 0.0005)
+    if x is not None:
+        r += list(0.05 * (x - x0))
+    return np.array(r), e
+
+
+def report(p, e=None):
+    e = e or evaluate(p)
+    print(f"{'mode':8s} {'paper Hz':>9s} {'model Hz':>9s} {'err %':>7s} {'paper %':>8s} {'model %':>8s}  ok")
+    for key, (f, z) in TABLE2.items():
+        fm, zm = e["modes"][key]
+        okf = abs(fm - f) <= 0.02 * f
+        okz = abs(zm - z) <= max(0.3 * z, 0.01)
+        print(f"{key:8s} {f:9.2f} {fm:9.2f} {100 * (fm - f) / f:7.2f} {100 * z:8.2f} {100 * zm:8.2f}  "
+              f"{'yes' if okf and okz else 'NO'}")
+    fc, zc = e["crit"]
+    print(f"SRh at {CRIT[0]:.0f} rpm: {fc:.2f} Hz (1x = {CRIT[0] / 60:.2f} Hz), damping {100 * zc:.1f} % (paper ~20 %)")
+    print(f"least rotor-mode damping 1000-6000 rpm: {100 * e['min_zeta']:.2f} %")
+    print(f"modes below the SR h mode at 3600 rpm: {e['n_below_SRh']} (paper: 4)")
+    for nm, (h, v) in e["um_per_K"].items():
+        th, tv = UM_PER_K[nm]
+        print(f"{nm}: {h:.3f} um/K (h) {v:.3f} (v); paper {th} / {tv}; "
+              f"err {100 * (h - th) / th:+.1f} % / {100 * (v - tv) / tv:+.1f} %")
+
+
+def fit(p0, max_nfev=60):
+    from scipy.optimize import least_squares
+
+    x0 = np.log([get(p0, path) for path, _, _ in FIT])
+    lo = np.log([a for _, a, _ in FIT])
+    hi = np.log([b for _, _, b in FIT])
+    x0 = np.clip(x0, lo + 1e-9, hi - 1e-9)
+
+    def params(x):
+        p = copy.deepcopy(p0)
+        for (path, _, _), v in zip(FIT, np.exp(x)):
+            put(p, path, v)
+        return p
+
+    def fun(x):
+        return residuals(params(x), x, x0)[0]
+
+    sol = least_squares(fun, x0, bounds=(lo, hi), diff_step=1e-3, max_nfev=max_nfev, x_scale=1.0)
+    print(f"least_squares: {sol.message} ({sol.nfev} evaluations, cost {sol.cost:.4g})")
+    return params(sol.x)
+
+
+def modified(p):
+    """tg450-modified: five-pad tilting-pad bearings (load between pads) at NDE and END."""
+    return tb.tg450_modified(p)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--fit", action="store_true", help="rerun the least-squares fit")
+    ap.add_argument("--write", action="store_true", help="write model/machines/tg450*.toml")
+    ap.add_argument("--max-nfev", type=int, default=60)
+    args = ap.parse_args(argv)
+    t0 = time.time()
+    p = copy.deepcopy(tb.TG450)
+    if args.fit:
+        p = fit(p, args.max_nfev)
+        print("fitted parameters:")
+        for path, lo, hi in FIT:
+            print(f"  {'.'.join(path):16s} = {get(p, path):.4g}   [{lo:.3g}, {hi:.3g}]")
+    r, e = residuals(p)
+    report(p, e)
+    print("residuals (error / scale):", np.array2string(r, precision=2, max_line_width=100))
+    if args.write:
+        out = ROOT / "model" / "machines"
+        for q, hdr in ((p, tb.HEADER_450), (modified(p), tb.HEADER_450M)):
+            f = out / f"{q['name']}.toml"
+            f.write_text(tb.build(q, hdr))
+            print(f"wrote {f.relative_to(ROOT)}")
+    print(f"done in {time.time() - t0:.1f} s")
+
+
+if __name__ == "__main__":
+    main()
