@@ -29,7 +29,13 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
+
+# One BLAS thread unless the user says otherwise: spiralwatch's dense solves are small
+# and OpenBLAS threads on a busy 2-core machine slow them down by an order of magnitude.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable

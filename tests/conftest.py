@@ -1,9 +1,16 @@
 """Shared fixtures: the reference rotors copied from ../shared/fixtures (ROSS 2.3.0)."""
 
-import json
+import os
+
+# Single-threaded BLAS before numpy loads: the dense reference eigensolves are small,
+# and OpenBLAS's threads on a loaded 2-core machine make them 20x slower, not faster.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import json  # noqa: E402
 from pathlib import Path
 
-import pytest
+import pytest  # noqa: E402
 
 from model.matrices import load_matrices
 from model.ross import read_ross
