@@ -51,7 +51,9 @@ def mechanism_order(mechanism: str) -> int:
 
 
 def mechanism_name(mechanism: str) -> str:
-    return _ALIASES.get(mechanism, mechanism) if mechanism_order(mechanism) is not None else mechanism
+    """Canonical name ("displacement", "velocity", "acceleration") of a mechanism or alias."""
+    mechanism_order(mechanism)  # raises on an unknown name
+    return _ALIASES.get(mechanism, mechanism)
 
 
 @dataclass(frozen=True)

@@ -1117,4 +1117,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    # run through the importable module so that plugins register on the same registry
+    from monitor.cli import main as _main
+
+    raise SystemExit(_main())

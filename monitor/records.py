@@ -134,13 +134,14 @@ class ReadReport:
     examples: dict = field(default_factory=dict)
     truncated: bool = False
     lost: str = ""
+    unit: str = "samples"  # what ``accepted`` counts ("messages" for a recovered file)
 
     @property
     def n_rejected(self) -> int:
         return int(sum(self.rejected.values()))
 
     def summary(self) -> str:
-        parts = [f"{self.accepted} samples accepted"]
+        parts = [f"{self.accepted} {self.unit} accepted"]
         for reason, n in sorted(self.rejected.items()):
             ex = ", ".join(self.examples.get(reason, [])[:3])
             parts.append(f"{n} rejected ({reason}{': ' + ex if ex else ''})")
@@ -151,7 +152,7 @@ class ReadReport:
     def to_dict(self) -> dict:
         return {"source": self.source, "accepted": self.accepted, "rejected": dict(self.rejected),
                 "examples": {k: list(v) for k, v in self.examples.items()}, "truncated": self.truncated,
-                "lost": self.lost}
+                "lost": self.lost, "unit": self.unit}
 
 
 @dataclass(frozen=True, eq=False)
