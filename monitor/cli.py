@@ -1073,7 +1073,7 @@ def _error(message: str) -> None:
 
 # Command modules outside this file register themselves with @command on import; one
 # module per command family keeps one author per file.
-PLUGINS = ("monitor.cmd_data", "monitor.cmd_simulate", "monitor.cmd_track")
+PLUGINS = ("monitor.cmd_data", "monitor.cmd_simulate", "monitor.cmd_track", "monitor.cmd_replay", "monitor.cmd_daemon", "monitor.cmd_report")
 
 
 def _load_plugins():

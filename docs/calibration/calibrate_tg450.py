@@ -34,11 +34,17 @@ from __future__ import annotations
 
 import argparse
 import copy
+import json
+import os
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+
+# one BLAS thread per process: the fit runs its Jacobian on two forked processes
+for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
@@ -46,7 +52,7 @@ sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(ROOT))
 
 import tgbuild as tb  # noqa: E402
-from model import modes  # noqa: E402
+from model import modes, stability_chart  # noqa: E402
 
 RPM = np.pi / 30
 
@@ -58,10 +64,12 @@ TABLE2 = {  # label: (Hz, damping ratio)
 CRIT = (3310.0, 55.17, 0.20)  # rpm, Hz, damping ratio of the h SR mode at its critical speed
 UM_PER_K = {"SR1": (2.8, 2.9), "SR2": (3.2, 3.3)}
 
-# adjusted parameters: (path, lower, upper)   -- all fitted on a log scale
+# adjusted parameters: (path, lower, upper), fitted on a log scale (of -value for the
+# negative speed exponent)
 FIT = [
-    (("body_E_factor",), 0.25, 0.8),
+    (("body_E_factor",), 0.6, 0.9),
     (("ew_od",), 0.55, 0.75),
+    (("seal_od",), 0.45, 0.60),
     (("DE", "kxx"), 3e8, 5e9), (("DE", "kyy"), 5e8, 1e10),
     (("DE", "cxx"), 5e5, 2e7), (("DE", "cyy"), 5e5, 2e7),
     (("NDE", "kxx"), 3e8, 5e9), (("NDE", "kyy"), 5e8, 1e10),
@@ -72,7 +80,22 @@ FIT = [
     (("ped_NDE", "kx"), 5e8, 1e10), (("ped_NDE", "ky"), 5e8, 2e10),
     (("ped_END", "kx"), 2e8, 5e9), (("ped_END", "ky"), 2e8, 5e9),
     (("sr_od",), 0.25, 0.35),
+    (("sr_span",), 2.4, 3.4),
+    (("sr1_pos",), 1.2, 2.6), (("sr2_pos",), 0.8, 2.2),
+    (("sr_ring_mass",), 100.0, 400.0),
+    (("srfan_pos",), 0.3, 2.8), (("srfan_mass",), 150.0, 400.0),
+    (("end_journal_od",), 0.2, 0.3),
+    (("sr_ring_od",), 0.38, 0.50),
+    (("END", "ec"), -2.0, -0.3),  # speed exponent of the END bearing damping (negative)
+    (("nde_ew_od",), 0.55, 0.8), (("nde_seal_od",), 0.45, 0.7),
 ]
+
+# chart-shape targets from the in-phase forward loop gain g(W) of SR1+SR2 (THEORY.md s. 6):
+# displacement threshold 1/Re g, velocity direction sign(Re g), acceleration threshold
+# where Re g < 0, direction of the displacement model sign(Im g).
+G_FORWARD_RPM = (1000, 1500, 2000, 2500, 3000, 3300, 3600, 3800, 4000, 4400, 4800)
+G_BACKWARD_RPM = (5100, 5400, 5700, 6000)
+STEEP = 0.35  # Re g at 3800 rpm <= STEEP * max Re g at 2000-3000 rpm (threshold x ~3)
 
 
 def get(p, path):
@@ -102,6 +125,32 @@ def pick(system, m, p):
     return out
 
 
+CHART_RPM = (1000, 1500, 2000, 2500, 3000, 3300, 3600, 3800, 4000, 4400, 4800, 5200, 5600, 6000)
+
+
+def _governing_omega(ch, mech):
+    """Spiral rate (rad/s) of the governing (lowest-threshold) thermal mode per speed."""
+    i = ch.mechanisms.index(mech)
+    h = np.where(np.isnan(ch.h_star[i]), np.inf, ch.h_star[i])
+    j = np.argmin(h, axis=1)
+    om = ch.omega_rad_s[i][np.arange(len(j)), j]
+    return np.where(np.isfinite(h.min(axis=1)), om, np.nan)
+
+
+def loop_gain(system, rpms):
+    """Forward loop gain of the in-phase bow (SR1 + SR2 with equal unit deflection)."""
+    from model.thermal import ReducedProblem
+
+    fwd = np.array([1, -1j, 1, -1j]) / 2
+    left = np.array([1, 1j, 1, 1j]) / 2
+    out = []
+    for n in rpms:
+        W = n * RPM
+        E = ReducedProblem(system, W, ["SR1", "SR2"]).E(1j * W, derivative=False)[0]
+        out.append(complex(left @ E @ fwd / 2))
+    return np.array(out)
+
+
 def evaluate(p, stab_speeds=(1000, 2000, 3000, 4000, 5000, 6000)):
     """Model numbers of every target."""
     s = tb.load(p)
@@ -111,17 +160,24 @@ def evaluate(p, stab_speeds=(1000, 2000, 3000, 4000, 5000, 6000)):
     for key in TABLE2:
         i = idx[key]
         res["modes"][key] = (float(m.wd_hz[i]), float(m.damping_ratio[i])) if i is not None else (np.nan, np.nan)
+    fr = tb.energy_fractions(s, m, tb.geometry(p)["flange"][1])
+    res["sr_share"] = {d: float(fr[idx["SR" + d], 1]) if idx["SR" + d] is not None else 0.0 for d in "hv"}
     mc = modes(s, CRIT[0] * RPM, 16)
     i = pick(s, mc, p)["SRh"]
     res["crit"] = (float(mc.wd_hz[i]), float(mc.damping_ratio[i]))
     res["min_zeta"] = min(float(modes(s, n * RPM, 16).damping_ratio.min()) for n in stab_speeds)
     res["um_per_K"] = {h.name: tuple(float(v) for v in h.um_per_K) for h in s.hotspots}
+    res["g"] = loop_gain(s, G_FORWARD_RPM + G_BACKWARD_RPM)
+    ch = stability_chart(s, np.array(CHART_RPM) * RPM, q=1e-3, h_max=1e4)
+    res["chart"] = {mech: (ch.governing(mech), _governing_omega(ch, mech) / 1e-3) for mech in ch.mechanisms}
     res["n_below_SRh"] = int(np.sum(m.wd_hz < res["modes"]["SRh"][0] - 1e-9))
+    others = [m.wd_hz[i] for i in range(len(m.wd_hz)) if i not in idx.values()]
+    res["lowest_other_hz"] = float(min(others)) if others else np.inf
     return res
 
 
-def residuals(p, x=None, x0=None):
-    e = evaluate(p)
+def residuals(p, x=None, x0=None, stab_speeds=(1000, 2000, 3000, 4000, 5000, 6000)):
+    e = evaluate(p, stab_speeds)
     r = []
     for key, (f, z) in TABLE2.items():
         fm, zm = e["modes"][key]
@@ -131,8 +187,31 @@ def residuals(p, x=None, x0=None):
         r.append((fm - f) / f / 0.01)
         r.append((zm - z) / (0.5 * max(0.3 * z, 0.01)))
     r.append((e["crit"][0] - CRIT[1]) / CRIT[1] / 0.01)
-    r.append((e["crit"][1] - CRIT[2]) / 0.03)
+    r.append((e["crit"][1] - CRIT[2]) / 0.01)
+    # clean slip-ring modes: most of their kinetic energy on the slip-ring shaft
+    r += [max(0.0, 0.55 - e["sr_share"][d]) / 0.05 for d in "hv"]
     r.append(max(0.0, 0.002 - e["min_zeta"]) / 0.0005)
+    for nm, (th, tv) in UM_PER_K.items():  # within 10 % of both h and v: aim at the middle
+        r.append((e["um_per_K"][nm][0] - 0.5 * (th + tv)) / (0.5 * (th + tv)) / 0.02)
+    g = e["g"]
+    nf = len(G_FORWARD_RPM)
+    r += [max(0.0, 0.05 - x) / 0.02 for x in g.real[:nf]]      # velocity forward below 4950
+    r += [max(0.0, x + 0.05) / 0.02 for x in g.real[nf:]]      # ... backward above
+    r += [max(0.0, x + 0.01) / 0.01 for x in g.imag]           # displacement backward
+    i38 = G_FORWARD_RPM.index(3800)
+    ref = max(g.real[G_FORWARD_RPM.index(n)] for n in (2000, 2500, 3000))
+    r.append(max(0.0, g.real[i38] / ref - STEEP) / 0.05)       # steep rise above SR h
+    # the stability chart itself (q = 1e-3 1/s): thresholds and spiral directions
+    n = np.array(CHART_RPM)
+    hd, od = e["chart"]["displacement"]
+    hd = np.where(np.isnan(hd), 1e4, hd)
+    low = np.log(hd[n <= 3300].min())
+    rise = np.mean(np.log(hd[(n >= 3600) & (n <= 4000)])) - low
+    r.append(max(0.0, np.log(3.0) - rise) / 0.1)               # displacement: x3 above SR h
+    r += [min(5.0, max(0.0, x + 0.05) / 0.05) for x in od[np.isfinite(od)]]  # displacement backward
+    hv, ov = e["chart"]["velocity"]
+    r += [min(5.0, max(0.0, 0.05 - x) / 0.05 if nn < 4950 else max(0.0, x + 0.05) / 0.05)
+          for nn, x in zip(n, ov) if np.isfinite(x)]              # velocity + below, - above
     if x is not None:
         r += list(0.05 * (x - x0))
     return np.array(r), e
@@ -157,26 +236,57 @@ def report(p, e=None):
               f"err {100 * (h - th) / th:+.1f} % / {100 * (v - tv) / tv:+.1f} %")
 
 
+_STATE: dict = {}
+
+
+def _to_x(v, lo):
+    """Fit variable of a parameter value: log(v), or log(-v) for negative parameters."""
+    return float(np.log(v if lo > 0 else -v))
+
+
+def _params(x):
+    p = copy.deepcopy(_STATE["p0"])
+    for (path, lo, _), v in zip(FIT, np.exp(x)):
+        put(p, path, v if lo > 0 else -v)
+    return p
+
+
+def _fun(x):
+    # the least damping falls monotonically with speed here: 3600 and 6000 rpm suffice
+    return residuals(_params(x), x, _STATE["x0"], stab_speeds=(3600, 6000))[0]
+
+
 def fit(p0, max_nfev=60):
+    """least_squares on log(parameters); forward-difference Jacobian on 2 processes."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
     from scipy.optimize import least_squares
 
-    x0 = np.log([get(p0, path) for path, _, _ in FIT])
-    lo = np.log([a for _, a, _ in FIT])
-    hi = np.log([b for _, _, b in FIT])
+    x0 = np.array([_to_x(get(p0, path), a) for path, a, _ in FIT])
+    lo = np.array([_to_x(a if a > 0 else b, a) for _, a, b in FIT])
+    hi = np.array([_to_x(b if a > 0 else a, a) for _, a, b in FIT])
     x0 = np.clip(x0, lo + 1e-9, hi - 1e-9)
+    _STATE.update(p0=copy.deepcopy(p0), x0=x0)
+    step = 1e-3
+    pool = ProcessPoolExecutor(2, mp_context=mp.get_context("fork"))
 
-    def params(x):
-        p = copy.deepcopy(p0)
-        for (path, _, _), v in zip(FIT, np.exp(x)):
-            put(p, path, v)
-        return p
+    def jac(x):
+        f0 = _fun(x)
+        xs = []
+        for j in range(len(x)):
+            xj = x.copy()
+            xj[j] = x[j] + step if x[j] + step <= hi[j] else x[j] - step
+            xs.append(xj)
+        cols = list(pool.map(_fun, xs))
+        return np.stack([(c - f0) / (xj - x).sum() for c, xj in zip(cols, xs)], axis=1)
 
-    def fun(x):
-        return residuals(params(x), x, x0)[0]
-
-    sol = least_squares(fun, x0, bounds=(lo, hi), diff_step=1e-3, max_nfev=max_nfev, x_scale=1.0)
-    print(f"least_squares: {sol.message} ({sol.nfev} evaluations, cost {sol.cost:.4g})")
-    return params(sol.x)
+    try:
+        sol = least_squares(_fun, x0, jac=jac, bounds=(lo, hi), max_nfev=max_nfev, x_scale=1.0)
+    finally:
+        pool.shutdown()
+    print(f"least_squares: {sol.message} ({sol.nfev} evaluations, {sol.njev} Jacobians, cost {sol.cost:.4g})")
+    return _params(sol.x)
 
 
 def modified(p):
@@ -188,15 +298,21 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--fit", action="store_true", help="rerun the least-squares fit")
     ap.add_argument("--write", action="store_true", help="write model/machines/tg450*.toml")
-    ap.add_argument("--max-nfev", type=int, default=60)
+    ap.add_argument("--max-nfev", type=int, default=60, help="function evaluations of the fit")
+    ap.add_argument("--params-in", help="start from parameters in this JSON file (default: tgbuild.TG450)")
+    ap.add_argument("--params-out", help="save the (fitted) parameters to this JSON file")
     args = ap.parse_args(argv)
     t0 = time.time()
     p = copy.deepcopy(tb.TG450)
+    if args.params_in:
+        p = json.loads(Path(args.params_in).read_text())
     if args.fit:
         p = fit(p, args.max_nfev)
         print("fitted parameters:")
         for path, lo, hi in FIT:
             print(f"  {'.'.join(path):16s} = {get(p, path):.4g}   [{lo:.3g}, {hi:.3g}]")
+    if args.params_out:
+        Path(args.params_out).write_text(json.dumps(p, indent=1))
     r, e = residuals(p)
     report(p, e)
     print("residuals (error / scale):", np.array2string(r, precision=2, max_line_width=100))

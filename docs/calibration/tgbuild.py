@@ -44,32 +44,33 @@ TG450 = {
     "rated_rpm": 3600.0,
     # --- generator rotor
     "E": 206e9, "rho": 7850.0, "alpha_th": 12e-6,
-    "body_od": 1.10, "body_length": 5.8, "body_E_factor": 0.42, "body_rho": 7700.0,
+    "body_od": 1.10, "body_length": 5.8, "body_E_factor": 0.631, "body_rho": 7700.0,
     "journal_od": 0.50, "journal_len": 0.60,
-    "shaft_end_od": 0.45, "shaft_end_len": 0.50,     # DE shaft end (coupling side)
-    "seal_od": 0.50, "seal_len": 1.10,              # H2 seal, fan hub
-    "ew_od": 0.62, "ew_len": 1.00,                  # under the retaining ring
+    "shaft_end_od": 0.50, "shaft_end_len": 0.40,     # DE shaft end (coupling side)
+    "seal_od": 0.536, "seal_len": 1.10,              # H2 seal, fan hub
+    "ew_od": 0.55, "ew_len": 1.00,                  # under the retaining ring
     "ring_mass": 3000.0, "ring_od": 1.10, "ring_id": 0.75,
     "fan_mass": 500.0, "fan_od": 1.0,
-    "coupling_mass": 1200.0, "coupling_od": 0.9,
+    "coupling_mass": 700.0, "coupling_od": 0.9,
     "flange_od": 0.65, "flange_len": 0.20,
     # --- slip-ring shaft
-    "sr_od": 0.28, "sr_span": 2.8,                  # NDE bearing to END bearing
-    "sr1_pos": 0.75, "sr_pitch": 0.45,              # SR1 from NDE bearing; SR2 = SR1 + pitch
-    "ring_width": 0.20, "sr_ring_od": 0.42, "sr_ring_mass": 160.0,
-    "srfan_pos": 2.10, "srfan_mass": 250.0, "srfan_od": 0.80,
+    "sr_od": 0.2965, "sr_span": 2.8,                  # NDE bearing to END bearing
+    "sr1_pos": 1.90, "sr2_pos": 1.34,              # ring centres from the NDE bearing (SR2 nearer mid-span)
+    "ring_width": 0.18, "sr_ring_od": 0.44, "sr_ring_mass": 160.0,
+    "srfan_pos": 0.70, "srfan_mass": 250.0, "srfan_od": 0.80,
     "end_journal_od": 0.25, "end_journal_len": 0.40, "stub_len": 0.20,
+    "nde_ew_od": 0.55, "nde_seal_od": 0.536,        # NDE shaft end (may differ from the DE end)
     # --- bearings at rated speed (N/m, N s/m) and their speed exponents
-    "DE": {"kxx": 1.34e9, "kyy": 4.3e9, "kxy": 0.08e9, "kyx": -0.15e9, "cxx": 2.8e6, "cyy": 3.1e6,
+    "DE": {"kxx": 0.94e9, "kyy": 4.19e9, "kxy": 0.04e9, "kyx": -0.08e9, "cxx": 2.393e6, "cyy": 19.95e6,
            "cxy": 0.0, "cyx": 0.0, "ek_xx": 0.1, "ek_yy": -0.2, "ek_x": 0.5, "ec": -1.0},
-    "NDE": {"kxx": 1.24e9, "kyy": 5.1e9, "kxy": 0.08e9, "kyx": -0.15e9, "cxx": 2.8e6, "cyy": 2.8e6,
+    "NDE": {"kxx": 1.008e9, "kyy": 5.821e9, "kxy": 0.04e9, "kyx": -0.08e9, "cxx": 2.147e6, "cyy": 3.118e6,
             "cxy": 0.0, "cyx": 0.0, "ek_xx": 0.1, "ek_yy": -0.2, "ek_x": 0.5, "ec": -1.0},
-    "END": {"kxx": 7.8e7, "kyy": 6.7e8, "kxy": 0.1e8, "kyx": -0.3e8, "cxx": 1.5e5, "cyy": 1.9e5,
+    "END": {"kxx": 0.9745e8, "kyy": 9.395e8, "kxy": 0.1e8, "kyx": -0.3e8, "cxx": 1.401e5, "cyy": 5.688e5,
             "cxy": 0.0, "cyx": 0.0, "ek_xx": 0.0, "ek_yy": 0.2, "ek_x": 0.5, "ec": -1.0},
     # --- pedestals (kg, N/m, N s/m)
-    "ped_DE": {"mx": 6000.0, "my": 6000.0, "kx": 1.37e9, "ky": 4.9e9, "cx": 1e6, "cy": 2e6},
-    "ped_NDE": {"mx": 6000.0, "my": 6000.0, "kx": 1.56e9, "ky": 6.4e9, "cx": 1e6, "cy": 2e6},
-    "ped_END": {"mx": 1500.0, "my": 1500.0, "kx": 1.2e9, "ky": 2.0e9, "cx": 2e5, "cy": 2e5},
+    "ped_DE": {"mx": 6000.0, "my": 6000.0, "kx": 0.8091e9, "ky": 1.117e9, "zeta": 0.03},
+    "ped_NDE": {"mx": 6000.0, "my": 6000.0, "kx": 2.56e9, "ky": 3.979e9, "zeta": 0.03},
+    "ped_END": {"mx": 1500.0, "my": 1500.0, "kx": 1.286e9, "ky": 2.263e9, "zeta": 0.03},
     "mesh": 0.2,
 }
 
@@ -131,7 +132,7 @@ def geometry(p):
     z["stub"] = (z["end_journal"][1], z["end_journal"][1] + p["stub_len"])
     z["bearings"] = {"DE": zDE, "NDE": zNDE, "END": zEND}
     z["SR1"] = zNDE + p["sr1_pos"]
-    z["SR2"] = zNDE + p["sr1_pos"] + p["sr_pitch"]
+    z["SR2"] = zNDE + p["sr2_pos"]
     z["srfan"] = zNDE + p["srfan_pos"]
     return z
 
@@ -188,8 +189,8 @@ def build(p, header: str = "") -> str:
         ("DE seal and fan shaft", "DE_seal", p["seal_od"], "forging"),
         ("DE end-winding shaft", "DE_ew", p["ew_od"], "forging"),
         ("rotor body", "body", p["body_od"], "body"),
-        ("NDE end-winding shaft", "NDE_ew", p["ew_od"], "forging"),
-        ("NDE seal and fan shaft", "NDE_seal", p["seal_od"], "forging"),
+        ("NDE end-winding shaft", "NDE_ew", p.get("nde_ew_od") or p["ew_od"], "forging"),
+        ("NDE seal and fan shaft", "NDE_seal", p.get("nde_seal_od") or p["seal_od"], "forging"),
         ("NDE journal", "NDE_journal", p["journal_od"], "forging"),
         ("coupling flange", "flange", p["flange_od"], "forging"),
         ("slip-ring shaft", "sr", p["sr_od"], "forging"),
@@ -235,8 +236,10 @@ def build(p, header: str = "") -> str:
             w(f"{c} = {_arr(t[c])}")
         pd = p["ped_" + nm]
         w("")
-        w("[bearing.pedestal]")
-        w(f"mx = {_f(pd['mx'])}\nmy = {_f(pd['my'])}\nkx = {_f(pd['kx'])}\nky = {_f(pd['ky'])}\ncx = {_f(pd['cx'])}\ncy = {_f(pd['cy'])}")
+        cx = pd.get("cx", 2 * pd.get("zeta", 0.0) * math.sqrt(pd["kx"] * pd["mx"]))
+        cy = pd.get("cy", 2 * pd.get("zeta", 0.0) * math.sqrt(pd["ky"] * pd["my"]))
+        w(f"[bearing.pedestal]  # structural damping {100 * pd.get('zeta', 0):.0f} % of the pedestal's own critical" if "zeta" in pd else "[bearing.pedestal]")
+        w(f"mx = {_f(pd['mx'])}\nmy = {_f(pd['my'])}\nkx = {_f(pd['kx'])}\nky = {_f(pd['ky'])}\ncx = {_f(cx)}\ncy = {_f(cy)}")
     for nm in ("SR1", "SR2"):
         w("")
         w("[[hotspot]]  # brush track of the slip ring; deflection from the NDE-END line")
@@ -325,3 +328,63 @@ def classify(system, m, body, z_split):
         else:
             out.append(("GEN1" if u[qa] * u[qb] > 0 else "GEN2") + d)
     return out
+
+
+# ------------------------------------------------------------------ 1180 MVA machine
+# Parameters of the 1180 MVA, 3000 rpm machine (make_tg1180.py --fit prints them).
+TG1180 = {
+    "name": "tg1180",
+    "description": "1180 MVA 3000 rpm 2-pole H2-cooled generator rotor with slip-ring shaft "
+                   "(Eckert et al., second case), three plain journal bearings in free-standing pedestals",
+    "rated_rpm": 3000.0,
+    "E": 206e9, "rho": 7850.0, "alpha_th": 12e-6,
+    "body_od": 1.25, "body_length": 7.4, "body_E_factor": 0.68, "body_rho": 7700.0,
+    "journal_od": 0.60, "journal_len": 0.70,
+    "shaft_end_od": 0.60, "shaft_end_len": 0.45,
+    "seal_od": 0.60, "seal_len": 1.30,
+    "ew_od": 0.66, "ew_len": 1.20,
+    "nde_ew_od": 0.66, "nde_seal_od": 0.62,
+    "ring_mass": 6000.0, "ring_od": 1.25, "ring_id": 0.85,
+    "fan_mass": 800.0, "fan_od": 1.15,
+    "coupling_mass": 1200.0, "coupling_od": 1.1,
+    "flange_od": 0.75, "flange_len": 0.25,
+    "sr_od": 0.34, "sr_span": 4.0,
+    "sr1_pos": 2.75, "sr2_pos": 1.65,
+    "ring_width": 0.22, "sr_ring_od": 0.52, "sr_ring_mass": 350.0,
+    "srfan_pos": 1.7, "srfan_mass": 450.0, "srfan_od": 0.95,
+    "end_journal_od": 0.28, "end_journal_len": 0.45, "stub_len": 0.25,
+    "DE": {"kxx": 2.0e9, "kyy": 7e9, "kxy": 0.07e9, "kyx": -0.14e9, "cxx": 3e6, "cyy": 2e7,
+           "cxy": 0.0, "cyx": 0.0, "ek_xx": 0.1, "ek_yy": -0.2, "ek_x": 0.5, "ec": -1.0},
+    "NDE": {"kxx": 1.2e9, "kyy": 9e9, "kxy": 0.07e9, "kyx": -0.14e9, "cxx": 2.4e6, "cyy": 1e7,
+            "cxy": 0.0, "cyx": 0.0, "ek_xx": 0.1, "ek_yy": -0.2, "ek_x": 0.5, "ec": -1.0},
+    "END": {"kxx": 3.0e8, "kyy": 1.2e9, "kxy": 0.1e8, "kyx": -0.3e8, "cxx": 2.5e5, "cyy": 1e6,
+            "cxy": 0.0, "cyx": 0.0, "ek_xx": 0.0, "ek_yy": 0.2, "ek_x": 0.5, "ec": -1.0},
+    "ped_DE": {"mx": 9000.0, "my": 9000.0, "kx": 2.5e9, "ky": 2.5e9, "zeta": 0.03},
+    "ped_NDE": {"mx": 9000.0, "my": 9000.0, "kx": 5e9, "ky": 9e9, "zeta": 0.03},
+    "ped_END": {"mx": 2000.0, "my": 2000.0, "kx": 1.5e9, "ky": 4e9, "zeta": 0.03},
+    "mesh": 0.2,
+}
+
+SPAN_EXTENSION_1180 = 1.2  # m: the fix of the 1180 MVA machine (paper: "by more than one meter")
+
+
+def tg1180_modified(p):
+    """The 1180 MVA fix: slip-ring bearing span longer by 1.2 m (END bearing moved outboard)."""
+    q = copy.deepcopy(p)
+    q["name"] = p["name"] + "-modified"
+    q["description"] = p["description"] + "; slip-ring bearing span +1.2 m"
+    q["sr_span"] = p["sr_span"] + SPAN_EXTENSION_1180
+    return q
+
+
+HEADER_1180 = """1180 MVA, 3000 rpm two-pole hydrogen-cooled turbogenerator rotor with slip-ring shaft: the
+second machine of Eckert et al. (section 4.4, Table 1): backward spiral at 3000 rpm, forward
+at 2350 rpm, none at 3200 rpm; slip-ring-shaft critical speed 2830 rpm. The paper gives no
+model data for it: this is a plausible machine of that class built like tg450 and tuned
+to those observations (docs/calibration/make_tg1180.py; docs/tg450.md).
+GENERATED by docs/calibration/make_tg1180.py --write; edit tgbuild.TG1180, not this file."""
+
+HEADER_1180M = """tg1180 with the paper's fix for it: the slip-ring bearing span (NDE to END bearing)
+lengthened by 1.2 m ("by more than one meter"), so that both slip-ring-shaft critical
+speeds lie well below the 3000 rpm rated speed. Everything else as tg1180.
+GENERATED by docs/calibration/make_tg1180.py --write; see docs/tg450.md."""

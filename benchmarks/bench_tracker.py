@@ -1,0 +1,481 @@
+"""Spiral tracker benchmark (issue 5): detection, direction, delay, efficiency, false alarms, speed.
+
+1. A generated matrix of spiral cases (:func:`build_matrix`, written down below and
+   printed with ``--list``): 2 directions x 5 growths per turn (1/2, 1/sqrt 2, 1 = limit
+   circle, sqrt 2, 2) x 4 sizes of the rotating part (3, 5, 10, 30 times the noise, for
+   the strongest probe) x 8 replicates = 320 cases. Each replicate draws, stratified
+   (a Latin hypercube over the replicates): the period (log-uniform 20 min to 5 h), the
+   mean sample interval (log-uniform 1 s to 60 s; intervals jittered, half of the cases
+   with independent times per probe), the number of probes (1 to 8, each probe its own
+   centre and rotating part between 0.4 and 1 of the strongest), the noise (0.3 to 1 um)
+   and the steady time before the onset (0.25 to 1 period). The vector is steady, then
+   turns from where it was: z_j = c_j + b_j exp((alpha + i omega)(t - t_s)),
+   c_j + b_j = the steady vector. Runs to 1.25 turns after the onset.
+2. No-spiral data: 8 streams of 4 days (32 days) with noise, outliers and dropouts, slow
+   drifts along lines (ramps, exponential thermal approaches), steps along lines (load
+   changes), a vector oscillating along a line (load cycles, daily cycle), speed changes
+   (steps and ramps, the vector jumps), probes failing and coming back with an offset,
+   bad-quality runs, outlier bursts, and all of these together (:func:`no_spiral_streams`).
+3. Metrics, with the targets of the issue:
+   - direction correct in >= 99 % of confirmed spirals;
+   - delay from the onset to ``spiral confirmed`` for |b| >= 5 sigma: median <= 0.25 and
+     95th percentile <= 0.5 of a period (a case not confirmed by 1.25 turns counts as
+     infinitely late);
+   - after one full turn, RMS over cases of (estimate - truth) / CRB for omega and alpha
+     <= 1.5 (CRB: full Fisher information of c, b, alpha, omega with c unknown, for the
+     same sample times from the onset to one turn after, :func:`monitor.crb.crb`);
+   - no ``spiral confirmed`` in the no-spiral data (nor before the onset of a spiral case);
+   - replay throughput >= 20,000 vectors/s per core (the tracker's loop only, CPU time).
+
+    python benchmarks/bench_tracker.py [--workers 2] [--cases N] [--days-scale 1] [--json] [--list]
+
+Takes about 5 minutes on 2 cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+
+from monitor.batch import fit_spiral  # noqa: E402
+from monitor.crb import crb  # noqa: E402
+from monitor.records import Event, Sample  # noqa: E402
+from monitor.tracker import SpiralTracker, TrackerConfig  # noqa: E402
+
+T0 = 1.7e9  # epoch of the synthetic recordings, s
+SPEED = 3600.0
+GROWTHS = (0.5, 2**-0.5, 1.0, 2**0.5, 2.0)
+SNRS = (3.0, 5.0, 10.0, 30.0)
+DIRECTIONS = (1, -1)
+REPLICATES = 8
+
+
+# =========================================================================== the matrix
+
+
+def build_matrix(seed: int = 20261212, replicates: int = REPLICATES) -> list:
+    """The spiral cases, deterministic for a seed (see the module docstring)."""
+    rng = np.random.default_rng(seed)
+    combos = [(d, g, s) for d in DIRECTIONS for g in GROWTHS for s in SNRS]
+    cases = []
+    for r in range(replicates):
+        # stratified draws: for each factor a permutation of the combos over strata
+        n = len(combos)
+        u_per = (rng.permutation(n) + rng.random(n)) / n
+        u_dt = (rng.permutation(n) + rng.random(n)) / n
+        probes = (rng.permutation(n) % 8) + 1
+        for i, (d, g, s) in enumerate(combos):
+            P = float(np.exp(np.log(1200.0) + u_per[i] * np.log(18000.0 / 1200.0)))
+            dt = float(np.exp(u_dt[i] * np.log(60.0)))
+            cases.append({
+                "id": len(cases), "direction": d, "growth_per_turn": float(g), "snr": float(s), "period_s": round(P, 1),
+                "dt_s": round(dt, 3), "n_probes": int(probes[i]), "jitter": round(float(rng.uniform(0.2, 0.9)), 3),
+                "independent_times": bool(rng.random() < 0.5), "sigma_um": round(float(rng.uniform(0.3, 1.0)), 3),
+                "pre_turns": round(float(rng.uniform(0.25, 1.0)), 3), "post_turns": 1.25,
+                "seed": int(rng.integers(2**31)),
+            })
+    return cases
+
+
+def _times(rng, t_end, dt, jitter):
+    n = int(t_end / dt * 1.3) + 20
+    steps = dt * (1 + jitter * rng.uniform(-1, 1, n))
+    t = np.cumsum(steps)
+    return t[t < t_end]
+
+
+def spiral_samples(case):
+    """(samples, truth) of one matrix case."""
+    rng = np.random.default_rng(case["seed"])
+    P = case["period_s"]
+    om = case["direction"] * 2 * math.pi / P
+    al = math.log(case["growth_per_turn"]) / P
+    lam = complex(al, om)
+    n = case["n_probes"]
+    sig = case["sigma_um"]
+    pre = case["pre_turns"] * P
+    t_end = pre + case["post_turns"] * P
+    ts = T0 + pre
+    c0 = rng.uniform(20, 80, n) * np.exp(1j * rng.uniform(0, 2 * math.pi, n))
+    u = np.r_[1.0, rng.uniform(0.4, 1.0, n - 1)]
+    b = case["snr"] * sig * u * np.exp(1j * rng.uniform(0, 2 * math.pi, n))
+    c = c0 - b
+    if case["independent_times"]:
+        times = [T0 + _times(rng, t_end, case["dt_s"], case["jitter"]) for _ in range(n)]
+    else:
+        tt = T0 + _times(rng, t_end, case["dt_s"], case["jitter"])
+        times = [tt] * n
+    rows = []
+    for j in range(n):
+        t = times[j]
+        tau = t - ts
+        z = np.where(tau < 0, c0[j], c[j] + b[j] * np.exp(lam * np.maximum(tau, 0)))
+        z = z + sig / math.sqrt(2) * (rng.standard_normal(t.size) + 1j * rng.standard_normal(t.size))
+        rows += [(float(tk), j, complex(zk)) for tk, zk in zip(t, z)]
+    rows.sort(key=lambda r: (r[0], r[1]))
+    samples = [Sample.from_phasor(t, f"P{j}", z, SPEED) for (t, j, z) in rows]
+    return samples, {"ts": ts, "omega": om, "alpha": al, "b": b, "c": c, "times": times, "sigma": sig}
+
+
+def run_case(case):
+    samples, tr = spiral_samples(case)
+    cfg = TrackerConfig()
+    trk = SpiralTracker(cfg)
+    P = case["period_s"]
+    ts = tr["ts"]
+    one = None
+    t_one = ts + P
+    c0 = time.process_time()
+    for s in samples:
+        e = trk.update(s)
+        if one is None and e is not None and e.t >= t_one:
+            one = e
+    cpu = time.process_time() - c0
+    alarms = trk.alarms
+    conf = [a for a in alarms if a.kind == "confirmed"]
+    first = conf[0] if conf else None
+    early = [a for a in conf if a.t < ts]
+    out = {"id": case["id"], "vectors": len(samples), "cpu_s": cpu, "snr": case["snr"],
+           "confirmed": first is not None and first.t >= ts, "false_before_onset": len(early),
+           "delay_turns": (first.t - ts) / P if first is not None and first.t >= ts else math.inf,
+           "direction_ok": None, "growth_at_confirm": None, "refits": trk.counters["refits"]}
+    if first is not None and first.t >= ts:
+        d = first.estimate.direction
+        out["direction_ok"] = d == ("forward" if case["direction"] > 0 else "backward")
+    # efficiency after one full turn
+    mask_t = [(t >= ts) & (t <= t_one) for t in tr["times"]]
+    tu = np.unique(np.concatenate([t[m] for t, m in zip(tr["times"], mask_t)]))
+    mask = np.stack([np.isin(tu, t[m]) for t, m in zip(tr["times"], mask_t)], axis=1)
+    bound = crb(tu, tr["b"], tr["alpha"], tr["omega"], tr["sigma"], t0=ts, mask=mask)
+    out["crb_omega"], out["crb_alpha"] = bound.std_omega, bound.std_alpha
+    if one is not None and math.isfinite(one.omega_rad_s):
+        out["e_omega"] = (one.omega_rad_s - tr["omega"]) / bound.std_omega
+        out["e_alpha"] = (one.alpha_per_s - tr["alpha"]) / bound.std_alpha
+        out["std_ratio"] = one.omega_std / bound.std_omega
+        out["state_one_turn"] = one.state
+    else:
+        out["e_omega"] = out["e_alpha"] = math.nan
+        out["state_one_turn"] = one.state if one is not None else "none"
+    # the batch estimator on the same stretch (onset to one turn), as the reference
+    Z = np.full(mask.shape, np.nan + 0j)
+    zs = {}
+    for s in samples:
+        if ts <= s.t <= t_one:
+            zs[(s.t, int(s.probe[1:]))] = s.z
+    idx = {t: i for i, t in enumerate(tu)}
+    for (t, j), z in zs.items():
+        Z[idx[t], j] = z
+    try:
+        bf = fit_spiral(tu, Z)
+        out["batch_e_omega"] = (bf.omega_rad_s - tr["omega"]) / bound.std_omega
+        out["batch_e_alpha"] = (bf.alpha_per_s - tr["alpha"]) / bound.std_alpha
+    except Exception as err:  # noqa: BLE001 - recorded, reported as a batch failure
+        out["batch_error"] = f"{type(err).__name__}: {err}"
+        out["batch_e_omega"] = out["batch_e_alpha"] = math.nan
+    return out
+
+
+# =========================================================================== no-spiral streams
+
+DAY = 86400.0
+
+
+def no_spiral_streams(days_scale: float = 1.0) -> list:
+    """Stream specs of the no-spiral data (8 x 4 days at days_scale = 1)."""
+    d = 4.0 * days_scale
+    return [
+        {"name": "noise, outliers, dropouts", "days": d, "dt": 10.0, "probes": 1, "seed": 1,
+         "defects": ["outliers", "dropouts"]},
+        {"name": "linear drifts along lines", "days": d, "dt": 5.0, "probes": 2, "seed": 2, "defects": ["ramps"]},
+        {"name": "thermal approaches and load steps", "days": d, "dt": 30.0, "probes": 3, "seed": 3,
+         "defects": ["load_steps", "thermal"]},
+        {"name": "oscillation along a line (load cycles, daily)", "days": d, "dt": 15.0, "probes": 2, "seed": 4,
+         "defects": ["cycles", "daily"]},
+        {"name": "speed changes", "days": d, "dt": 10.0, "probes": 2, "seed": 5, "defects": ["speed"]},
+        {"name": "probes failing and coming back", "days": d, "dt": 20.0, "probes": 4, "seed": 6,
+         "defects": ["outages", "bad_quality", "offsets"]},
+        {"name": "outlier bursts and steps, sparse", "days": d, "dt": 60.0, "probes": 1, "seed": 7,
+         "defects": ["bursts", "load_steps", "dropouts"]},
+        {"name": "everything, dense", "days": d, "dt": 2.0, "probes": 3, "seed": 8,
+         "defects": ["outliers", "dropouts", "ramps", "load_steps", "thermal", "cycles", "daily", "speed", "outages",
+                     "bad_quality", "bursts", "amp_phase_noise"]},
+    ]
+
+
+def stream_samples(spec):
+    """(samples, events) of a no-spiral stream: every motion is along a fixed line per probe."""
+    rng = np.random.default_rng(1000 + spec["seed"])
+    D = spec["days"] * DAY
+    n = spec["probes"]
+    f = set(spec["defects"])
+    t = _times(rng, D, spec["dt"], 0.5)
+    K = t.size
+    sig = rng.uniform(0.3, 0.8, n)
+    base = rng.uniform(20, 80, n) * np.exp(1j * rng.uniform(0, 2 * math.pi, n))
+    dirs = np.exp(1j * rng.uniform(0, 2 * math.pi, n))  # the line of each probe
+    u = np.zeros((K, n))  # position along the line, um
+    events = []
+    if "ramps" in f:  # drifts: ramps of 1 to 6 h, 2 to 15 um, at random times
+        for _ in range(int(spec["days"] * 4)):
+            a, L = rng.uniform(0, D), rng.uniform(3600, 6 * 3600)
+            amp = rng.uniform(2, 15) * rng.choice([-1, 1])
+            u += amp * np.clip((t - a) / L, 0, 1)[:, None] * rng.uniform(0.5, 1.0, n)[None, :]
+    if "thermal" in f:  # exponential approaches (time constants 10 min to 2 h)
+        for _ in range(int(spec["days"] * 3)):
+            a, tc = rng.uniform(0, D), rng.uniform(600, 7200)
+            amp = rng.uniform(3, 20) * rng.choice([-1, 1])
+            u += amp * np.where(t > a, 1 - np.exp(-(t - a) / tc), 0)[:, None] * rng.uniform(0.5, 1.0, n)[None, :]
+    if "load_steps" in f:  # load changes: a step and a lagged part along the line
+        for _ in range(int(spec["days"] * 3)):
+            a = rng.uniform(0, D)
+            amp = rng.uniform(2, 12) * rng.choice([-1, 1])
+            tc = rng.uniform(300, 3600)
+            events.append(Event(t=T0 + a, kind="load", value=float(amp)))
+            u += amp * np.where(t > a, 0.6 + 0.4 * (1 - np.exp(-(t - a) / tc)), 0)[:, None] * \
+                rng.uniform(0.5, 1.0, n)[None, :]
+    if "cycles" in f:  # load cycling along the line, periods 40 min to 6 h
+        for _ in range(3):
+            Pc = rng.uniform(2400, 6 * 3600)
+            u += rng.uniform(2, 8) * np.sin(2 * math.pi * t / Pc + rng.uniform(0, 6.3))[:, None] * \
+                rng.uniform(0.5, 1.0, n)[None, :]
+    if "daily" in f:
+        u += rng.uniform(3, 10) * np.cos(2 * math.pi * (t / DAY - 0.6))[:, None] * np.ones((1, n))
+    z = base[None, :] + dirs[None, :] * u
+    speed = np.full(K, SPEED)
+    if "speed" in f:  # speed steps (the vector jumps to a new place) and ramps
+        cur = SPEED
+        for a in np.sort(rng.uniform(0, D, int(spec["days"] * 2))):
+            new = float(rng.choice([3000.0, 3300.0, 3500.0, 3600.0]))
+            ramp = rng.uniform(0, 1800)
+            seg = t > a
+            speed = np.where(seg, np.where(t < a + ramp, cur + (new - cur) * (t - a) / max(ramp, 1), new), speed)
+            jump = rng.uniform(5, 30, n) * np.exp(1j * rng.uniform(0, 2 * math.pi, n))
+            z = z + np.where(seg, 1.0, 0.0)[:, None] * jump[None, :] * np.clip((t - a) / max(ramp, 1), 0, 1)[:, None]
+            cur = new
+    noise = sig[None, :] / math.sqrt(2) * (rng.standard_normal((K, n)) + 1j * rng.standard_normal((K, n)))
+    zn = z + noise
+    keep = np.ones((K, n), bool)
+    quality = np.full((K, n), "good", dtype=object)
+    if "dropouts" in f:
+        keep &= rng.random((K, n)) > 0.05
+        for _ in range(int(spec["days"] * 2)):  # gaps of 5 min to 2 h
+            a, L = rng.uniform(0, D), rng.uniform(300, 7200)
+            keep &= ~((t > a) & (t < a + L))[:, None]
+    if "outages" in f:  # a probe fails for 1 to 8 h, sometimes comes back with an offset
+        for _ in range(int(spec["days"] * 2)):
+            j = int(rng.integers(n))
+            a, L = rng.uniform(0, D), rng.uniform(3600, 8 * 3600)
+            keep[(t > a) & (t < a + L), j] = False
+            if "offsets" in f and rng.random() < 0.5:
+                zn[t >= a + L, j] += rng.uniform(3, 10) * dirs[j] * rng.choice([-1, 1])
+    if "bad_quality" in f:
+        for _ in range(int(spec["days"] * 3)):
+            j = int(rng.integers(n))
+            a, L = rng.uniform(0, D), rng.uniform(60, 1800)
+            sel = (t > a) & (t < a + L)
+            quality[sel, j] = "bad"
+            zn[sel, j] = zn[sel, j] * rng.uniform(0, 3) + rng.normal(0, 20)  # garbage values
+    if "outliers" in f:
+        m = rng.random((K, n)) < 0.003
+        zn[m] += rng.uniform(10, 60, m.sum()) * np.exp(1j * rng.uniform(0, 2 * math.pi, m.sum()))
+    if "bursts" in f:
+        for _ in range(int(spec["days"] * 6)):
+            k0 = int(rng.integers(K - 3))
+            L = int(rng.integers(1, 4))
+            j = int(rng.integers(n))
+            zn[k0 : k0 + L, j] += rng.uniform(10, 60, L) * np.exp(1j * rng.uniform(0, 2 * math.pi, L))
+    amp = 2 * np.abs(zn)
+    lag = np.rad2deg(-np.angle(zn)) % 360.0
+    if "amp_phase_noise" in f:  # amplitude and phase noise on top (anisotropic)
+        amp = np.abs(amp + 0.3 * rng.standard_normal(amp.shape))
+        lag = (lag + 0.3 * rng.standard_normal(lag.shape)) % 360.0
+    samples = []
+    for k in range(K):
+        tk = T0 + float(t[k])
+        for j in range(n):
+            if keep[k, j]:
+                samples.append(Sample(tk, f"P{j}", float(amp[k, j]), float(lag[k, j]), float(speed[k]),
+                                      quality[k, j]))
+    return samples, events
+
+
+def run_stream(spec):
+    samples, events = stream_samples(spec)
+    trk = SpiralTracker(TrackerConfig())
+    ev = sorted(events, key=lambda e: e.t)
+    ie = 0
+    c0 = time.process_time()
+    for s in samples:
+        while ie < len(ev) and ev[ie].t <= s.t:
+            trk.event(ev[ie])
+            ie += 1
+        trk.update(s)
+    cpu = time.process_time() - c0
+    kinds = {}
+    for a in trk.alarms:
+        kinds[a.kind] = kinds.get(a.kind, 0) + 1
+    conf = [a for a in trk.alarms if a.kind == "confirmed"]
+    return {"name": spec["name"], "days": spec["days"], "vectors": len(samples), "cpu_s": cpu, "alarms": kinds,
+            "false_confirmed": len(conf), "examples": [a.reason for a in conf[:3]],
+            "outliers": trk.counters["outliers"], "steps": trk.counters["steps"],
+            "segments": trk.counters["segments"], "rejected": sum(trk.counters["rejected"].values())}
+
+
+# =========================================================================== throughput
+
+
+def throughput(seconds=8 * 3600.0, probes=4, dt=1.0):
+    """Vectors/s of a tight update loop over a 4-probe, 1 s replay with a spiral in it."""
+    case = {"id": -1, "direction": 1, "growth_per_turn": 1.4, "snr": 10.0, "period_s": 3600.0, "dt_s": dt,
+            "n_probes": probes, "jitter": 0.3, "independent_times": False, "sigma_um": 0.5,
+            "pre_turns": seconds / 3600.0 / 2, "post_turns": seconds / 3600.0 / 2, "seed": 7}
+    samples, _ = spiral_samples(case)
+    trk = SpiralTracker(TrackerConfig())
+    upd = trk.update
+    c0 = time.process_time()
+    for s in samples:
+        upd(s)
+    cpu = time.process_time() - c0
+    return {"vectors": len(samples), "cpu_s": cpu, "per_s": len(samples) / cpu, "probes": probes, "dt_s": dt}
+
+
+# =========================================================================== main
+
+
+def _pct(a, q):
+    a = np.sort(np.asarray(a, float))
+    if a.size == 0:
+        return math.nan
+    k = (a.size - 1) * q / 100
+    lo, hi = int(math.floor(k)), int(math.ceil(k))
+    if not math.isfinite(a[hi]):
+        return math.inf if hi == lo or not math.isfinite(a[lo]) else math.inf
+    return float(a[lo] + (a[hi] - a[lo]) * (k - lo))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--cases", type=int, default=None, help="run only the first N cases (default all)")
+    ap.add_argument("--days-scale", type=float, default=1.0, help="scale the no-spiral days (default 1: 32 days)")
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument("--list", action="store_true", help="print the case matrix and exit")
+    ap.add_argument("--save", type=str, default=None, help="also write the JSON result to this file")
+    opts = ap.parse_args(argv)
+    cases = build_matrix()
+    if opts.list:
+        for c in cases:
+            print(json.dumps(c))
+        return 0
+    if opts.cases is not None:
+        cases = cases[: opts.cases]
+    streams = no_spiral_streams(opts.days_scale)
+    wall = time.perf_counter()
+    if opts.workers > 1:
+        from multiprocessing import get_context
+
+        with get_context("fork").Pool(opts.workers) as pool:
+            st_async = pool.map_async(run_stream, streams, chunksize=1)
+            res = pool.map(run_case, sorted(cases, key=lambda c: -c["period_s"] / c["dt_s"] * c["n_probes"]),
+                           chunksize=1)
+            st = st_async.get()
+    else:
+        res = [run_case(c) for c in cases]
+        st = [run_stream(s) for s in streams]
+    res.sort(key=lambda r: r["id"])
+    tp = throughput()
+    wall = time.perf_counter() - wall
+
+    conf = [r for r in res if r["confirmed"]]
+    dir_acc = float(np.mean([r["direction_ok"] for r in conf])) if conf else math.nan
+    big = [r for r in res if r["snr"] >= 5]
+    delays = [r["delay_turns"] for r in big]
+    med, p95 = _pct(delays, 50), _pct(delays, 95)
+    eo = np.array([r["e_omega"] for r in res], float)
+    ea = np.array([r["e_alpha"] for r in res], float)
+    ok = np.isfinite(eo) & np.isfinite(ea)
+    rms_o = float(np.sqrt(np.mean(eo[ok] ** 2))) if ok.any() else math.nan
+    rms_a = float(np.sqrt(np.mean(ea[ok] ** 2))) if ok.any() else math.nan
+    beo = np.array([r["batch_e_omega"] for r in res], float)
+    bea = np.array([r["batch_e_alpha"] for r in res], float)
+    bok = np.isfinite(beo) & np.isfinite(bea)
+    days = sum(s["days"] for s in st)
+    false_ns = sum(s["false_confirmed"] for s in st)
+    false_pre = sum(r["false_before_onset"] for r in res)
+    vec = sum(r["vectors"] for r in res) + sum(s["vectors"] for s in st)
+    cpu = sum(r["cpu_s"] for r in res) + sum(s["cpu_s"] for s in st)
+    by_snr = {}
+    for s in SNRS:
+        rr = [r for r in res if r["snr"] == s]
+        e = np.array([r["e_omega"] for r in rr], float)
+        a = np.array([r["e_alpha"] for r in rr], float)
+        m = np.isfinite(e) & np.isfinite(a)
+        by_snr[str(s)] = {"cases": len(rr), "confirmed": sum(r["confirmed"] for r in rr),
+                          "delay_median_turns": _pct([r["delay_turns"] for r in rr], 50),
+                          "delay_p95_turns": _pct([r["delay_turns"] for r in rr], 95),
+                          "rms_e_omega": float(np.sqrt(np.mean(e[m] ** 2))) if m.any() else math.nan,
+                          "rms_e_alpha": float(np.sqrt(np.mean(a[m] ** 2))) if m.any() else math.nan,
+                          "no_estimate_at_one_turn": int((~m).sum())}
+    targets = {
+        "direction >= 99 % of confirmed": (dir_acc, dir_acc >= 0.99),
+        "delay median <= 0.25 turn (|b| >= 5 sigma)": (med, med <= 0.25),
+        "delay p95 <= 0.5 turn (|b| >= 5 sigma)": (p95, p95 <= 0.5),
+        "RMS omega error / CRB <= 1.5 after one turn": (rms_o, rms_o <= 1.5),
+        "RMS alpha error / CRB <= 1.5 after one turn": (rms_a, rms_a <= 1.5),
+        "no 'spiral confirmed' in no-spiral data": (false_ns + false_pre, false_ns + false_pre == 0),
+        "throughput >= 20,000 vectors/s (replay, 1 core)": (tp["per_s"], tp["per_s"] >= 20000),
+    }
+    out = {
+        "cases": len(res), "confirmed": len(conf), "direction_accuracy": dir_acc,
+        "delay_median_turns": med, "delay_p95_turns": p95, "delay_cases": len(big),
+        "rms_e_omega": rms_o, "rms_e_alpha": rms_a, "cases_with_estimate_at_one_turn": int(ok.sum()),
+        "batch_rms_e_omega": float(np.sqrt(np.mean(beo[bok] ** 2))) if bok.any() else math.nan,
+        "batch_rms_e_alpha": float(np.sqrt(np.mean(bea[bok] ** 2))) if bok.any() else math.nan,
+        "by_snr": by_snr, "no_spiral_days": days, "false_confirmed_no_spiral": false_ns,
+        "false_confirmed_before_onset": false_pre, "streams": st, "throughput": tp,
+        "matrix_vectors_per_cpu_s": vec / cpu if cpu > 0 else math.nan, "wall_s": wall,
+        "targets": {k: {"value": v, "pass": bool(p)} for k, (v, p) in targets.items()},
+        "per_case": res,
+    }
+    if opts.save:
+        Path(opts.save).write_text(json.dumps(out, default=float))
+    if opts.json:
+        print(json.dumps(out, default=float))
+        return 0
+    print(f"spiral cases: {len(res)} ({len(conf)} confirmed), no-spiral data: {days:.0f} days, wall {wall:.0f} s")
+    print(f"{'snr':>5} {'cases':>5} {'conf':>5} {'delay med':>9} {'p95':>6} {'rms e_w':>8} {'rms e_a':>8} {'no est':>6}")
+    for s, b in by_snr.items():
+        print(f"{float(s):5.0f} {b['cases']:5d} {b['confirmed']:5d} {b['delay_median_turns']:9.3f} "
+              f"{b['delay_p95_turns']:6.3f} {b['rms_e_omega']:8.2f} {b['rms_e_alpha']:8.2f} "
+              f"{b['no_estimate_at_one_turn']:6d}")
+    missed = [r["id"] for r in res if not r["confirmed"]]
+    slow = sorted(big, key=lambda r: -r["delay_turns"])[:5]
+    worst = sorted([r for r in res if np.isfinite(r["e_omega"])], key=lambda r: -abs(r["e_omega"]))[:5]
+    print(f"not confirmed by 1.25 turns: {missed}; slowest (|b| >= 5 sigma): "
+          + ", ".join(f"#{r['id']} {r['delay_turns']:.2f}" for r in slow)
+          + "; largest |e_omega|: " + ", ".join(f"#{r['id']} {r['e_omega']:+.1f}" for r in worst))
+    print(f"batch estimator (onset to one turn): RMS e_omega {out['batch_rms_e_omega']:.2f}, "
+          f"e_alpha {out['batch_rms_e_alpha']:.2f} (x CRB)")
+    for s in st:
+        print(f"  no-spiral '{s['name']}': {s['days']:.1f} d, {s['vectors']} vectors, alarms {s['alarms']}, "
+              f"{s['vectors'] / max(s['cpu_s'], 1e-9):.0f} vectors/s")
+    print(f"throughput: {tp['per_s']:.0f} vectors/s ({tp['probes']} probes, {tp['dt_s']:.0f} s, {tp['vectors']} "
+          f"vectors); whole benchmark {out['matrix_vectors_per_cpu_s']:.0f} vectors/s per core")
+    for k, (v, p) in targets.items():
+        print(f"{'PASS' if p else 'FAIL'}  {k}: {v:.4g}")
+    return 0 if all(p for _, p in targets.values()) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
