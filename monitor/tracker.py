@@ -1914,7 +1914,7 @@ class SpiralTracker:
         srt = np.sort(best_t)  # inf (never within the horizon) sorts last; quantiles by rank
         q = [float(srt[min(int(round(f * (D - 1))), D - 1)]) for f in (0.05, 0.5, 0.95)]
         j0 = int(best_probe[0]) if best_probe[0] >= 0 else int(np.bincount(best_probe[best_probe >= 0]).argmax())
-        self._forecast = {"limit": cfg.amplitude_limit_um_pp, "probe": self._probes[j0], "t_s": _num(t + float(q[1])),
+        self._forecast = {"limit": float(cfg.amplitude_limit_um_pp), "probe": self._probes[j0], "t_s": _num(t + float(q[1])),
                           "t_lo_s": _num(t + float(q[0])), "t_hi_s": _num(t + float(q[2])),
                           "p": float(np.mean(np.isfinite(best_t))), "t_from": t, "horizon": H}
 
