@@ -55,10 +55,21 @@ def _mark_positions(x, y, n=10):
     return idx
 
 
+def _isolated(y) -> np.ndarray:
+    """Indices of finite values whose neighbours are not finite (no line segment joins them)."""
+    ok = np.isfinite(np.asarray(y, float))
+    prev = np.concatenate([[False], ok[:-1]])
+    nxt = np.concatenate([ok[1:], [False]])
+    return np.flatnonzero(ok & ~prev & ~nxt)
+
+
 MECH_INPUT = {"displacement": "shaft displacement", "velocity": "shaft velocity", "acceleration": "shaft acceleration"}
 
 
-def plot_stability_chart(chart, path, rated_rpm=None, title=None):
+COMPARE_COLOUR = "tab:green"
+
+
+def plot_stability_chart(chart, path, rated_rpm=None, title=None, compare=None):
     """Threshold heat ratio h* against speed (log scale), one panel per mechanism.
 
     As in Eckert et al., Fig. 9: displacement blue, velocity red, acceleration black;
@@ -66,6 +77,8 @@ def plot_stability_chart(chart, path, rated_rpm=None, title=None):
     ~10 % of the speed axis where the spiral at threshold turns forward / backward; the
     region above the governing line (growing spiral) shaded; the rated speed dotted.
     A panel without a line means no threshold up to ``chart.h_max``.
+    ``compare``: a second chart (same mechanisms; e.g. the machine after a modification,
+    Fig. 11) whose governing line is drawn over each panel, green dash-dotted.
     Returns the path written.
     """
     plt = _pyplot()
@@ -78,6 +91,12 @@ def plot_stability_chart(chart, path, rated_rpm=None, title=None):
     D = chart.direction
     n_mech, ns, m = H.shape
     h_max = float(chart.h_max)
+    H2 = None
+    if compare is not None:
+        rpm2 = np.asarray(compare.speeds_rad_s) / RPM
+        idx = {mech: a for a, mech in enumerate(compare.mechanisms)}
+        H2 = [np.asarray(compare.h_star)[idx[mech], :, 0] if mech in idx else None for mech in chart.mechanisms]
+        D2 = [compare.direction[idx[mech], :, 0] if mech in idx else None for mech in chart.mechanisms]
     height = max(FIGSIZE[1], 2.3 * n_mech + 1.3)
     fig, axes = plt.subplots(n_mech, 1, sharex=True, figsize=(FIGSIZE[0], height), constrained_layout=True,
                              squeeze=False)
@@ -87,6 +106,8 @@ def plot_stability_chart(chart, path, rated_rpm=None, title=None):
         col = MECH_COLOURS.get(mech, f"C{a}")
         h0 = H[a, :, 0]
         fin = H[a][np.isfinite(H[a])]
+        if H2 is not None and H2[a] is not None:
+            fin = np.concatenate([fin, H2[a][np.isfinite(H2[a])]])
         if fin.size:
             lo = 10 ** np.floor(np.log10(fin.min()) - 0.15)
             hi = min(h_max, 10 ** np.ceil(np.log10(fin.max()) + 0.15))
@@ -96,6 +117,8 @@ def plot_stability_chart(chart, path, rated_rpm=None, title=None):
         for j in range(m - 1, -1, -1):
             ax.plot(rpm, H[a, :, j], color=col, lw=2.0 if j == 0 else 1.1, ls="-" if j == 0 else "--",
                     alpha=1.0 if j == 0 else 0.75, zorder=3 if j == 0 else 2)
+            lone = _isolated(H[a, :, j])  # a threshold at one speed only draws no line: mark it
+            ax.plot(rpm[lone], H[a, lone, j], "o", color=col, ms=4 if j == 0 else 3, zorder=3)
         ok = np.isfinite(h0)
         if ok.any():
             ax.fill_between(rpm, np.where(ok, h0, hi), hi, where=ok, color=col, alpha=0.10, lw=0, zorder=1)
@@ -106,6 +129,12 @@ def plot_stability_chart(chart, path, rated_rpm=None, title=None):
         else:
             ax.text(0.5, 0.5, f"no threshold up to h = {h_max:g}: stable over this speed range",
                     transform=ax.transAxes, ha="center", va="center", fontsize=10, color=col)
+        if H2 is not None and H2[a] is not None:
+            ax.plot(rpm2, H2[a], color=COMPARE_COLOUR, lw=2.0, ls="-.", zorder=3)
+            for i in _mark_positions(rpm2, H2[a], n=7):
+                ax.annotate("(+)" if D2[a][i] > 0 else "(-)", (rpm2[i], H2[a][i]), xytext=(0, -4),
+                            textcoords="offset points", ha="center", va="top", fontsize=8, color=COMPARE_COLOUR,
+                            fontweight="bold", zorder=4, path_effects=[withStroke(linewidth=2.5, foreground="white")])
         ax.set_title(f"{MECH_CASE.get(mech, '')}: heat input ~ {MECH_INPUT.get(mech, mech)}", loc="left",
                      fontsize=9, color=col, fontweight="bold", pad=3)
         if rated_rpm is not None:
@@ -123,7 +152,11 @@ def plot_stability_chart(chart, path, rated_rpm=None, title=None):
         axes[-1].set_xlim(rpm[0], rpm[-1])
     axes[-1].set_xlabel("rotor speed (rpm)")
     fig.supylabel("threshold heat ratio (log scale)", fontsize=10)
-    handles = [Line2D([], [], color="0.3", lw=2.0, ls="-", label="threshold, thermal mode 0 (governing)")]
+    handles = [Line2D([], [], color="0.3", lw=2.0, ls="-", label="threshold, thermal mode 0 (governing)"
+                      + (f": {chart.machine}" if compare is not None else ""))]
+    if compare is not None:
+        handles.append(Line2D([], [], color=COMPARE_COLOUR, lw=2.0, ls="-.",
+                              label=f"governing threshold: {compare.machine or 'compared machine'}"))
     if m > 1:
         handles.append(Line2D([], [], color="0.3", lw=1.1, ls="--", label="thermal modes 1+"))
     handles.append(Patch(facecolor="0.6", alpha=0.3, label="unstable: growing spiral"))
@@ -132,8 +165,11 @@ def plot_stability_chart(chart, path, rated_rpm=None, title=None):
         handles.append(Line2D([], [], color="0.25", ls=":", lw=1.4, label="rated speed"))
     fig.legend(handles=handles, loc="outside lower center", ncol=3, fontsize=8, frameon=False)
     hs = ", ".join(chart.hotspots)
-    fig.suptitle(title or f"{chart.machine or 'machine'}: hot-spot stability chart "
-                 f"(hot spots {hs}, q = {chart.q_per_s:g} 1/s)", fontsize=11)
+    name = chart.machine or "machine"
+    if compare is not None:
+        name = f"{name} vs {compare.machine or 'compared machine'}"
+    fig.suptitle(title or f"{name}: hot-spot stability chart (hot spots {hs}, q = {chart.q_per_s:g} 1/s)",
+                 fontsize=11)
     return _save(fig, path)
 
 
@@ -172,16 +208,68 @@ def _end_labels(ax, ends, gap=0.035):
         ax.text(x + 0.005 * (x1 - x0), f, s, transform=tr, fontsize=8, color=c, va="center", ha="left")
 
 
-def plot_campbell(campbell, path, rated_rpm=None, title=None):
+def plot_campbell(campbell, path, rated_rpm=None, title=None, compare=None):
     """Two stacked panels: damped natural frequency (cpm) and damping ratio (%) against speed.
 
     Forward-whirling stretches solid, backward dashed; a mode whose nodes do not all whirl
     the same way ("mixed") is drawn by its dominant direction (forward energy share above or
     below 0.5). The 1x line and the critical speeds (its crossings) are marked; modes are
     labelled h / v where their horizontal energy share at rated speed (else at the last
-    speed) makes it clear (>= 0.75 / <= 0.25). Returns the path written.
+    speed) makes it clear (>= 0.75 / <= 0.25). ``compare``: a second Campbell diagram
+    (e.g. the machine after a modification, Eckert et al., Fig. 10), drawn in a second
+    column with the same axes. Returns the path written.
     """
     plt = _pyplot()
+    from matplotlib.lines import Line2D
+
+    diagrams = [campbell] if compare is None else [campbell, compare]
+    figsize = FIGSIZE if compare is None else (1.75 * FIGSIZE[0], FIGSIZE[1])
+    fig, axes = plt.subplots(2, len(diagrams), sharex=True, sharey="row", figsize=figsize, constrained_layout=True,
+                             gridspec_kw={"height_ratios": [3, 2]}, squeeze=False)
+    top = max(_campbell_top(cb) for cb in diagrams)
+    zmax = max(_campbell_zmax(cb) for cb in diagrams)
+    mode_handles = []
+    for c, cb in enumerate(diagrams):
+        handles = _campbell_panels(axes[0, c], axes[1, c], cb, rated_rpm, top, zmax)
+        if compare is None:  # with two diagrams the mode numbers differ: the line-end labels name them
+            mode_handles = handles
+        if compare is not None:
+            axes[0, c].text(0.02, 0.97, cb.machine or f"machine {c + 1}", transform=axes[0, c].transAxes,
+                            ha="left", va="top", fontsize=10, fontweight="bold",
+                            bbox={"facecolor": "white", "edgecolor": "0.6", "pad": 3})
+        if c > 0:
+            axes[0, c].set_ylabel("")
+            axes[1, c].set_ylabel("")
+    style = [Line2D([], [], color="0.3", ls="-", label="forward whirl"),
+             Line2D([], [], color="0.3", ls="--", label="backward whirl"),
+             Line2D([], [], color="0.2", lw=1.0, label="1x (synchronous)"),
+             Line2D([], [], marker="o", mfc="none", mec="black", ls="none", label="critical speed")]
+    if rated_rpm is not None:
+        style.append(Line2D([], [], color="0.25", ls=":", lw=1.4, label="rated speed"))
+    fig.legend(handles=mode_handles + style, loc="outside lower center", ncol=5 if compare is None else 7,
+               fontsize=7, frameon=False)
+    name = campbell.machine or "machine"
+    if compare is not None:
+        name = f"{name} vs {compare.machine or 'compared machine'}"
+    fig.suptitle(title or f"{name}: Campbell diagram (h / v: horizontal / vertical mode)", fontsize=11)
+    return _save(fig, path)
+
+
+def _campbell_top(campbell) -> float:
+    rpm = np.asarray(campbell.speeds_rad_s) / RPM
+    cpm = np.asarray(campbell.wd_rad_s) * 60.0 / (2 * np.pi)
+    fmax = np.nanmax(cpm) if np.isfinite(cpm).any() else rpm[-1]
+    return 1.05 * max(fmax, rpm[-1], 1.0)
+
+
+def _campbell_zmax(campbell) -> float:
+    zeta = 100.0 * np.asarray(campbell.damping_ratio)
+    zmax = np.nanmax(zeta) if np.isfinite(zeta).any() else 1.0
+    return max(1.0, 1.05 * zmax)
+
+
+def _campbell_panels(ax1, ax2, campbell, rated_rpm, top, zmax):
+    """Draw one Campbell diagram on (frequency, damping) axes; returns the mode legend handles."""
     from matplotlib.lines import Line2D
 
     rpm = np.asarray(campbell.speeds_rad_s) / RPM
@@ -190,8 +278,6 @@ def plot_campbell(campbell, path, rated_rpm=None, title=None):
     ff = np.asarray(campbell.forward_fraction)
     hf = np.asarray(campbell.horizontal_fraction)
     ns, k = cpm.shape
-    fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=FIGSIZE, constrained_layout=True,
-                                   gridspec_kw={"height_ratios": [3, 2]})
     ref = int(np.argmin(np.abs(rpm - rated_rpm))) if rated_rpm is not None else ns - 1
     mode_handles = []
     ends = []
@@ -229,25 +315,14 @@ def plot_campbell(campbell, path, rated_rpm=None, title=None):
         ax1.annotate(f"rated {rated_rpm:g} rpm", (rated_rpm, 1.0), xycoords=("data", "axes fraction"),
                      xytext=(0, 2), textcoords="offset points", ha="center", va="bottom", fontsize=8,
                      color="0.25")
-    fmax = np.nanmax(cpm) if np.isfinite(cpm).any() else rpm[-1]
-    ax1.set_ylim(0, 1.05 * max(fmax, rpm[-1], 1.0))
+    ax1.set_ylim(0, top)
     if ns > 1:
         ax1.set_xlim(rpm[0], rpm[-1] + 0.06 * (rpm[-1] - rpm[0]))
     ax1.set_ylabel("damped natural frequency (cpm)")
     _end_labels(ax1, ends)
-    zmax = np.nanmax(zeta) if np.isfinite(zeta).any() else 1.0
-    ax2.set_ylim(0, max(1.0, 1.05 * zmax))
+    ax2.set_ylim(0, zmax)
     ax2.set_ylabel("damping ratio (%)")
     ax2.set_xlabel("rotor speed (rpm)")
     for ax in (ax1, ax2):
         ax.grid(True, alpha=0.5)
-    style = [Line2D([], [], color="0.3", ls="-", label="forward whirl"),
-             Line2D([], [], color="0.3", ls="--", label="backward whirl"),
-             Line2D([], [], color="0.2", lw=1.0, label="1x (synchronous)"),
-             Line2D([], [], marker="o", mfc="none", mec="black", ls="none", label="critical speed")]
-    if rated_rpm is not None:
-        style.append(Line2D([], [], color="0.25", ls=":", lw=1.4, label="rated speed"))
-    fig.legend(handles=mode_handles + style, loc="outside lower center", ncol=5, fontsize=7, frameon=False)
-    fig.suptitle(title or f"{campbell.machine or 'machine'}: Campbell diagram "
-                 "(h / v: horizontal / vertical mode)", fontsize=11)
-    return _save(fig, path)
+    return mode_handles

@@ -231,6 +231,12 @@ def add_plot_option(p: argparse.ArgumentParser, what: str) -> None:
     p.add_argument("--plot", metavar="FILE.png", type=Path, help=f"also write {what} as a PNG image to FILE.png")
 
 
+def add_compare_option(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument("--compare", metavar="MACHINE2",
+                   help=f"a second machine (name or path, e.g. the machine after a modification), computed at "
+                   f"the same speeds and settings: {what}")
+
+
 def add_speeds_option(p: argparse.ArgumentParser, default_text: str) -> None:
     p.add_argument(
         "--speeds",
@@ -613,6 +619,8 @@ def _campbell_args(p):
                    help="eigensolver: dense (all eigenvalues), sparse (shift-invert Arnoldi with banded LU), "
                    "projected (modal projection refined on the full model) or auto (dense below 60 DOFs, "
                    "else projected; default)")
+    add_compare_option(p, "its critical speeds are listed too, and the plot shows the two diagrams side by side "
+                       "(Eckert et al., Fig. 10: before / after)")
     add_json_option(p)
     add_plot_option(p, "the Campbell diagram (frequency and damping ratio against speed)")
 
@@ -634,16 +642,28 @@ def cmd_model_campbell(args) -> int:
     warnings = _extrapolation_warnings(system, rpm, "campbell speeds:")
     for w in warnings:
         warn(w)
+    other = model.load_machine(args.compare) if args.compare else None
+    if other is not None:
+        for w in _extrapolation_warnings(other, rpm, f"campbell speeds ({other.name}):"):
+            warn(w)
     with Progress(f"{PROG} model campbell {system.name}") as prog:
         cb = model.campbell_diagram(system, rpm * RPM, n_modes=args.modes, method=args.method, progress=prog)
+    cb2 = None
+    if other is not None:
+        with Progress(f"{PROG} model campbell {other.name}") as prog:
+            cb2 = model.campbell_diagram(other, rpm * RPM, n_modes=args.modes, method=args.method, progress=prog)
     at_rated = model.modes(system, system.rated_speed, args.modes, args.method) if rated else None
     if args.plot:
         from model.plots import plot_campbell
 
-        plot_campbell(cb, args.plot, rated_rpm=rated)
+        plot_campbell(cb, args.plot, rated_rpm=rated, compare=cb2)
     if args.json:
         d = cb.to_dict()
         d.pop("machine", None)
+        compare = None
+        if cb2 is not None:
+            compare = {"machine": other.name, "source": str(other.source), **{k: v for k, v in cb2.to_dict().items()
+                                                                            if k != "machine"}}
         emit_json(
             "spiralwatch.model.campbell/1",
             {
@@ -654,6 +674,7 @@ def cmd_model_campbell(args) -> int:
                 "method": cb.diagnostics.get("method"),
                 **d,
                 "at_rated": at_rated.to_dict() if at_rated is not None else None,
+                "compare": compare,
                 "plot": str(args.plot) if args.plot else None,
                 "warnings": warnings,
             },
@@ -665,15 +686,7 @@ def cmd_model_campbell(args) -> int:
         "",
         "critical speeds (tracked mode crossing the 1x line; mode numbers as in the plot)",
     ]
-    rows = []
-    for c in cb.critical_speeds:
-        s = int(np.argmin(np.abs(cb.speeds_rad_s - c["speed_rad_s"])))
-        hf = float(cb.horizontal_fraction[s, c["mode"]])
-        ffs = float(cb.forward_fraction[s, c["mode"]])
-        rows.append([f"{c['speed_rpm']:.0f}", c["mode"], c["whirl"], f"{ffs:.2f}", _orientation(hf),
-                     f"{100 * c['damping_ratio']:.2f}"])
-    out.append(_table(["rpm", "mode", "whirl", "fwd share", "h/v", "damping (%)"], rows, "rrlrlr") if rows
-               else "  none in the speed range")
+    out.append(_critical_table(cb))
     if at_rated is not None:
         out.append("")
         out.append(f"modes at rated speed {rated:g} rpm (numbered by frequency at this speed)")
@@ -690,11 +703,25 @@ def cmd_model_campbell(args) -> int:
     else:
         out.append("")
         out.append("no rated speed in the machine file: no rated-speed mode table")
+    if cb2 is not None:
+        out += ["", f"compare: {other.name}, critical speeds", _critical_table(cb2)]
     if args.plot:
         out.append("")
         out.append(f"plot written to {args.plot}")
     print("\n".join(out))
     return 0
+
+
+def _critical_table(cb) -> str:
+    rows = []
+    for c in cb.critical_speeds:
+        s = int(np.argmin(np.abs(cb.speeds_rad_s - c["speed_rad_s"])))
+        hf = float(cb.horizontal_fraction[s, c["mode"]])
+        ffs = float(cb.forward_fraction[s, c["mode"]])
+        rows.append([f"{c['speed_rpm']:.0f}", c["mode"], c["whirl"], f"{ffs:.2f}", _orientation(hf),
+                     f"{100 * c['damping_ratio']:.2f}"])
+    return (_table(["rpm", "mode", "whirl", "fwd share", "h/v", "damping (%)"], rows, "rrlrlr") if rows
+            else "  none in the speed range")
 
 
 # ---- model chart
@@ -715,6 +742,8 @@ def _chart_args(p):
     add_hotspots_option(p)
     p.add_argument("--workers", type=_int_type("worker count", 1), default=1, metavar="N",
                    help="processes to spread the speeds over (default 1: in process)")
+    add_compare_option(p, "its governing thresholds are summarised too, and the plot draws them over the "
+                       "first machine's (Eckert et al., Fig. 11: before / after); it needs the same hot-spot names")
     add_json_option(p)
     add_plot_option(p, "the stability chart (threshold heat ratio against speed, log scale)")
 
@@ -772,6 +801,50 @@ def _chart_summary(chart, rated_chart):
     return out
 
 
+def _chart_of(system, rpm, names, args, rated_rpm=None):
+    """(chart, chart at rated speed or None, governing summary) of one machine.
+
+    ``rated_rpm`` overrides the machine's own rated speed (a compared machine is
+    summarised at the first machine's)."""
+    with Progress(f"{PROG} model chart {system.name}") as prog:
+        extra = {"workers": args.workers} if args.workers > 1 else {}
+        chart = model.stability_chart(system, rpm * RPM, mechanisms=args.mechanisms, q=args.q, h_max=args.h_max,
+                                      hotspots=names, progress=prog, **extra)
+    rated = rated_rpm if rated_rpm is not None else _rated_rpm(system)
+    rated_chart = None
+    if rated:
+        rated_chart = model.stability_chart(system, [rated * RPM], mechanisms=args.mechanisms, q=args.q,
+                                            h_max=args.h_max, hotspots=names)
+    failures = chart.diagnostics.get("failures") or {}
+    if failures:
+        warn(f"{system.name}: threshold search failed at {len(failures)} mechanism/speed points (shown as no "
+             f"threshold); first: {next(iter(failures.values()))}")
+    return chart, rated_chart, _chart_summary(chart, rated_chart)
+
+
+def _summary_lines(summary, mechanisms, rpm, h_max) -> list[str]:
+    out = []
+    for mech in mechanisms:
+        s = summary[mech]
+        if s["minimum"] is None:
+            out.append(f"{mech}: no threshold up to h = {h_max:g} in {rpm[0]:g}-{rpm[-1]:g} rpm")
+            continue
+        mn = s["minimum"]
+        rng = ", ".join(
+            f"{'(+)' if r['direction'] == 'forward' else '(-)'} {r['from_rpm']:.0f}"
+            + (f"-{r['to_rpm']:.0f}" if r["to_rpm"] > r["from_rpm"] else "")
+            for r in s["direction_ranges"]
+        )
+        line = (f"{mech}: lowest h* = {mn['h_star']:.3g} {'(+)' if mn['direction'] == 'forward' else '(-)'} "
+                f"at {mn['speed_rpm']:.0f} rpm; turning {rng} rpm")
+        if s["at_rated"] is not None:
+            ar = s["at_rated"]
+            line += (f"; at rated {ar['h_star']:.3g} {'(+)' if ar['direction'] == 'forward' else '(-)'}"
+                     if ar["h_star"] is not None and math.isfinite(ar["h_star"]) else "; stable at rated speed")
+        out.append(line)
+    return out
+
+
 @command(
     "chart",
     group="model",
@@ -793,23 +866,23 @@ def cmd_model_chart(args) -> int:
     warnings = _extrapolation_warnings(system, rpm, "chart speeds:")
     for w in warnings:
         warn(w)
-    with Progress(f"{PROG} model chart {system.name}") as prog:
-        extra = {"workers": args.workers} if args.workers > 1 else {}
-        chart = model.stability_chart(system, rpm * RPM, mechanisms=args.mechanisms, q=args.q, h_max=args.h_max,
-                                      hotspots=names, progress=prog, **extra)
-    rated_chart = None
-    if rated:
-        rated_chart = model.stability_chart(system, [system.rated_speed], mechanisms=args.mechanisms, q=args.q,
-                                            h_max=args.h_max, hotspots=names)
-    failures = chart.diagnostics.get("failures") or {}
-    if failures:
-        warn(f"threshold search failed at {len(failures)} mechanism/speed points (shown as no threshold); "
-             f"first: {next(iter(failures.values()))}")
-    summary = _chart_summary(chart, rated_chart)
+    other = model.load_machine(args.compare) if args.compare else None
+    if other is not None:
+        missing = [n for n in names if n not in {h.name for h in other.hotspots}]
+        if missing:
+            raise CliError(f"--compare {args.compare!r}: machine {other.name!r} has no hot spot "
+                           f"{', '.join(map(repr, missing))} (it has {', '.join(h.name for h in other.hotspots) or 'none'})")
+        for w in _extrapolation_warnings(other, rpm, f"chart speeds ({other.name}):"):
+            warn(w)
+    chart, rated_chart, summary = _chart_of(system, rpm, names, args)
+    chart2 = summary2 = None
+    if other is not None:
+        chart2, _, summary2 = _chart_of(other, rpm, names, args, rated_rpm=rated)
     if args.plot:
         from model.plots import plot_stability_chart
 
-        plot_stability_chart(chart, args.plot, rated_rpm=rated)
+        plot_stability_chart(chart, args.plot, rated_rpm=rated, compare=chart2)
+    failures = chart.diagnostics.get("failures") or {}
     if args.json:
         d = chart.to_dict()
         d.pop("machine", None)
@@ -826,6 +899,9 @@ def cmd_model_chart(args) -> int:
                 "diagnostics": {"method": chart.diagnostics.get("method"),
                                 "factorizations": chart.diagnostics.get("factorizations"),
                                 "failures": failures},
+                "compare": None if chart2 is None else {
+                    "machine": other.name, "source": str(other.source),
+                    **{k: v for k, v in chart2.to_dict().items() if k != "machine"}, "governing": summary2},
                 "plot": str(args.plot) if args.plot else None,
                 "warnings": warnings,
             },
@@ -855,24 +931,10 @@ def cmd_model_chart(args) -> int:
         rows.append(cells)
     out.append(_table(headers, rows))
     out.append("")
-    for mech in chart.mechanisms:
-        s = summary[mech]
-        if s["minimum"] is None:
-            out.append(f"{mech}: no threshold up to h = {args.h_max:g} in {rpm[0]:g}-{rpm[-1]:g} rpm")
-            continue
-        mn = s["minimum"]
-        rng = ", ".join(
-            f"{'(+)' if r['direction'] == 'forward' else '(-)'} {r['from_rpm']:.0f}"
-            + (f"-{r['to_rpm']:.0f}" if r["to_rpm"] > r["from_rpm"] else "")
-            for r in s["direction_ranges"]
-        )
-        line = (f"{mech}: lowest h* = {mn['h_star']:.3g} {'(+)' if mn['direction'] == 'forward' else '(-)'} "
-                f"at {mn['speed_rpm']:.0f} rpm; turning {rng} rpm")
-        if s["at_rated"] is not None:
-            ar = s["at_rated"]
-            line += (f"; at rated {ar['h_star']:.3g} {'(+)' if ar['direction'] == 'forward' else '(-)'}"
-                     if ar["h_star"] is not None and math.isfinite(ar["h_star"]) else "; stable at rated speed")
-        out.append(line)
+    out += _summary_lines(summary, chart.mechanisms, rpm, args.h_max)
+    if summary2 is not None:
+        out += ["", f"compare: {other.name}"]
+        out += ["  " + line for line in _summary_lines(summary2, chart.mechanisms, rpm, args.h_max)]
     if args.plot:
         out.append("")
         out.append(f"plot written to {args.plot}")

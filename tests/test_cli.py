@@ -235,6 +235,27 @@ def test_chart_bad_plot_path_fails_before_computing(capsys, tmp_path):
     assert code == 2 and ".png" in err
 
 
+def test_chart_compare_before_after(capsys, tmp_path):
+    """--compare: the paper's fix raises the velocity threshold at rated speed (Fig. 11)."""
+    png = tmp_path / "fig11.png"
+    doc, _ = run_json(capsys, "model", "chart", "tg450", "--compare", "tg450-modified", "--mechanisms", "b",
+                      "--speeds", "3000,3600", "--plot", str(png))
+    before = doc["governing"]["velocity"]["at_rated"]["h_star"]
+    cmp = doc["compare"]
+    assert cmp["machine"] == "tg450-modified" and len(cmp["thresholds"]) == len(doc["thresholds"])
+    after = cmp["governing"]["velocity"]["at_rated"]
+    assert after["speed_rpm"] == pytest.approx(3600) and after["h_star"] > 3 * before
+    assert png.read_bytes()[:8] == PNG_MAGIC
+    code, out, _ = run(capsys, "model", "chart", "tg450", "--compare", "tg450-modified", "--mechanisms", "b",
+                       "--speeds", "3600")
+    assert code == 0 and "compare: tg450-modified" in out
+
+
+def test_chart_compare_needs_the_same_hotspots(capsys):
+    code, out, err = run(capsys, "model", "chart", "tg450", "--compare", "compressor_seal", "--speeds", "3600")
+    assert code == 2 and out == "" and "'SR1'" in err and "compressor_seal" in err and "DRUM" in err
+
+
 def test_chart_from_npz_path(capsys):
     doc, _ = run_json(capsys, "model", "chart", str(NPZ), "--speeds", "2000,3000", "--mechanisms",
                       "displacement", "--h-max", "100")
@@ -258,6 +279,16 @@ def test_campbell_json_and_plot(capsys, tmp_path):
     assert {"wd_rad_s", "damping_ratio", "whirl", "horizontal_fraction"} <= set(doc["modes"][0])
     assert isinstance(doc["critical_speeds"], list)
     assert len(doc["at_rated"]["modes"]) == 4
+    assert png.read_bytes()[:8] == PNG_MAGIC and png.stat().st_size > 10_000
+
+
+def test_campbell_compare_side_by_side(capsys, tmp_path):
+    png = tmp_path / "fig10.png"
+    doc, _ = run_json(capsys, "model", "campbell", "tg450", "--compare", "tg450-modified", "--speeds",
+                      "0:6000:13", "--modes", "8", "--plot", str(png))
+    crit = [c["speed_rpm"] for c in doc["compare"]["critical_speeds"]]
+    assert doc["compare"]["machine"] == "tg450-modified" and doc["compare"]["speeds_rpm"] == doc["speeds_rpm"]
+    assert any(c > 3600 * 1.1 for c in crit)
     assert png.read_bytes()[:8] == PNG_MAGIC and png.stat().st_size > 10_000
 
 

@@ -1,33 +1,53 @@
-"""Calibrate the 450 MVA turbogenerator model (tg450) against Eckert et al., Table 2.
+"""Calibrate the 450 MVA turbogenerator model (tg450) against Eckert et al.
 
 Run from the repository root::
 
-    .venv/bin/python docs/calibration/calibrate_tg450.py            # evaluate, print residuals
-    .venv/bin/python docs/calibration/calibrate_tg450.py --fit      # refit (about 1-2 min)
-    .venv/bin/python docs/calibration/calibrate_tg450.py --fit --write   # refit and write TOMLs
+    .venv/bin/python docs/calibration/calibrate_tg450.py          # evaluate, print residuals (2 s)
+    .venv/bin/python docs/calibration/calibrate_tg450.py --fit    # refit from tgbuild.TG450 (~2 min)
+    .venv/bin/python docs/calibration/calibrate_tg450.py --write  # write model/machines/tg450*.toml
 
 Without ``--write`` nothing under model/machines is touched. ``--write`` writes
 model/machines/tg450.toml and tg450-modified.toml from the parameters (the fitted ones
-with ``--fit``, else those stored in ``tgbuild.TG450``).
+with ``--fit``, else those stored in ``tgbuild.TG450``, which are the shipped ones).
+``--params-out FILE`` saves the (fitted) parameters as JSON, ``--params-in FILE``
+starts from such a file. To ship a refit: paste its values into ``tgbuild.TG450``.
 
 Fit: scipy.optimize.least_squares (trust-region reflective) on the log of the adjusted
-parameters (``FIT`` below, with bounds that keep every value plausible for the class of
-machine), with a weak pull (weight 0.05 per e-fold) toward the starting values so
-that the under-determined directions stay put.
+parameters (``FIT`` below; bounds keep every value plausible for the class of machine),
+with a pull (``PULL`` = 0.3 per e-fold; 0.05 in the first stages) toward the start so
+that under-determined directions stay put; forward-difference Jacobian on two
+processes. The fit is local: it was run in stages from hand-set starting values, adding
+targets and parameters as the physics required (docs/tg450.md, "How the fit was done"); rerunning it from the shipped values
+reproduces them.
 
 Targets (residual = error / scale):
 * the six modes of Table 2 at 3600 rpm: frequency error / 1 %, damping-ratio error /
-  (half the tolerance max(30 % relative, 1 percentage point));
-* horizontal SR mode at 3310 rpm (its critical speed): frequency 55.17 Hz (/ 1 %) and
-  damping ratio 20 % (/ 3 points);
-* every rotor mode at 1000-6000 rpm stable with damping ratio >= 0.2 % (penalty).
+  half the tolerance max(30 % relative, 1 percentage point);
+* horizontal SR mode at 3310 rpm (its critical speed): frequency 55.17 Hz (/ 1 %),
+  damping ratio 20 % (/ 1 point);
+* the same numbers kept inside ``BAND`` (85 %) of their tolerance bands (one-sided
+  penalties, steep), so that the chart-shape penalties cannot push one out of them;
+* every rotor mode at 3600 and 6000 rpm (1000-6000 rpm in the report) stable with a
+  damping ratio >= 0.2 %;
+* thermal deflection per kelvin of SR1, SR2 at the middle of the paper's h and v
+  figures (/ 2 %); it is set by the ring positions and the ring diameter D;
+* the SR modes clean: >= 55 % of their kinetic energy on the slip-ring shaft (penalty);
+* the shape of the paper's Figure 9 (q = 1e-3 1/s), as one-sided penalties: from the
+  in-phase forward loop gain g(W) of SR1+SR2 (THEORY.md section 6) Re g > 0 below and
+  < 0 above the vertical SR resonance, Im g < 0; and from the stability chart itself
+  (``CHART_RPM``, dense at 5200-5450 rpm where the 87-88 Hz generator 3rd bending v mode
+  crosses 1x and once turned the displacement model forward): displacement model
+  backward with a margin (spiral rate omega / q <= -``DISP_MARGIN``) and its threshold at
+  3600-4000 rpm three times its minimum below 3300 rpm, velocity model forward below
+  4950 rpm and backward above;
+* the velocity model's threshold and spiral rate at 3200, 3500, 3600 rpm within 2 % of
+  those of the stage-3 model (``OBS_REF``, docs/tg450.md "How the fit was done"): the
+  shipped recordings and the diagnosis tests stand on the velocity model at those speeds
+  (after a refit, run recordings/make_recordings.py and the tests).
 
 Modes are identified by shape (``tgbuild.classify``): the slip-ring shaft mode is the
 h (v) mode with the largest kinetic-energy share on the slip-ring shaft; GEN 1st /
 2nd bending are the lowest generator modes with U / S shape over the body.
-
-The thermal deflections (2.8 / 3.2 um/K) are set by the seat geometry, not fitted:
-``sr1_pos``, ``sr_pitch``, ``ring_width`` and ``sr_ring_od`` (see docs/tg450.md).
 """
 
 from __future__ import annotations
@@ -67,7 +87,6 @@ UM_PER_K = {"SR1": (2.8, 2.9), "SR2": (3.2, 3.3)}
 # adjusted parameters: (path, lower, upper), fitted on a log scale (of -value for the
 # negative speed exponent)
 FIT = [
-    (("body_E_factor",), 0.6, 0.9),
     (("ew_od",), 0.55, 0.75),
     (("seal_od",), 0.45, 0.60),
     (("DE", "kxx"), 3e8, 5e9), (("DE", "kyy"), 5e8, 1e10),
@@ -95,6 +114,13 @@ FIT = [
 # where Re g < 0, direction of the displacement model sign(Im g).
 G_FORWARD_RPM = (1000, 1500, 2000, 2500, 3000, 3300, 3600, 3800, 4000, 4400, 4800)
 G_BACKWARD_RPM = (5100, 5400, 5700, 6000)
+PULL = 0.3  # pull toward the start per e-fold (0.05 in the first stages of the fit)
+# velocity model at 3200, 3500, 3600 rpm (q = 1e-3): (threshold, spiral rate / q) of the
+# stage-3 model; kept within OBS_TOL (log)
+OBS_REF = {3200: (1.1522, 1.3469), 3500: (0.8943, 0.6924), 3600: (0.9607, 0.5535)}
+OBS_TOL = 0.02
+BAND = 0.85  # hard-ish limit: fraction of the tolerance band of Table 2 and the critical speed
+DISP_MARGIN = 0.02  # displacement model: spiral rate omega / q <= -DISP_MARGIN at every chart speed
 STEEP = 0.35  # Re g at 3800 rpm <= STEEP * max Re g at 2000-3000 rpm (threshold x ~3)
 
 
@@ -125,7 +151,8 @@ def pick(system, m, p):
     return out
 
 
-CHART_RPM = (1000, 1500, 2000, 2500, 3000, 3300, 3600, 3800, 4000, 4400, 4800, 5200, 5600, 6000)
+CHART_RPM = (1000, 1500, 2000, 2500, 3000, 3300, 3600, 3800, 4000, 4400, 4800, 5200, 5250, 5300, 5350, 5400,
+             5450, 5600, 6000)
 
 
 def _governing_omega(ch, mech):
@@ -170,6 +197,8 @@ def evaluate(p, stab_speeds=(1000, 2000, 3000, 4000, 5000, 6000)):
     res["g"] = loop_gain(s, G_FORWARD_RPM + G_BACKWARD_RPM)
     ch = stability_chart(s, np.array(CHART_RPM) * RPM, q=1e-3, h_max=1e4)
     res["chart"] = {mech: (ch.governing(mech), _governing_omega(ch, mech) / 1e-3) for mech in ch.mechanisms}
+    chv = stability_chart(s, np.array(sorted(OBS_REF)) * RPM, ("velocity",), q=1e-3)
+    res["obs"] = (chv.governing("velocity"), _governing_omega(chv, "velocity") / 1e-3)
     res["n_below_SRh"] = int(np.sum(m.wd_hz < res["modes"]["SRh"][0] - 1e-9))
     others = [m.wd_hz[i] for i in range(len(m.wd_hz)) if i not in idx.values()]
     res["lowest_other_hz"] = float(min(others)) if others else np.inf
@@ -178,42 +207,60 @@ def evaluate(p, stab_speeds=(1000, 2000, 3000, 4000, 5000, 6000)):
 
 def residuals(p, x=None, x0=None, stab_speeds=(1000, 2000, 3000, 4000, 5000, 6000)):
     e = evaluate(p, stab_speeds)
-    r = []
+    r, names = [], []
+
+    def add(label, *values):
+        r.extend(values)
+        names.extend([label] * len(values))
     for key, (f, z) in TABLE2.items():
         fm, zm = e["modes"][key]
         if not np.isfinite(fm):
-            r += [10.0, 10.0]
+            add(f"{key} not found", 10.0, 10.0)
             continue
-        r.append((fm - f) / f / 0.01)
-        r.append((zm - z) / (0.5 * max(0.3 * z, 0.01)))
-    r.append((e["crit"][0] - CRIT[1]) / CRIT[1] / 0.01)
-    r.append((e["crit"][1] - CRIT[2]) / 0.01)
+        add(f"{key} frequency", (fm - f) / f / 0.01)
+        add(f"{key} damping", (zm - z) / (0.5 * max(0.3 * z, 0.01)))
+    # stay inside the tolerance bands (85 % of them) of Table 2 and of the critical speed
+    for key, (f, z) in TABLE2.items():
+        fm, zm = e["modes"][key]
+        if np.isfinite(fm):
+            add(f"{key} frequency band", max(0.0, abs(fm - f) / (0.02 * f) - BAND) / 0.05)
+            add(f"{key} damping band", max(0.0, abs(zm - z) / max(0.3 * z, 0.01) - BAND) / 0.05)
+    add("SRh critical damping band", max(0.0, abs(e["crit"][1] - CRIT[2]) / max(0.3 * CRIT[2], 0.01) - BAND) / 0.05)
+    add("SRh critical frequency", (e["crit"][0] - CRIT[1]) / CRIT[1] / 0.01)
+    add("SRh critical damping", (e["crit"][1] - CRIT[2]) / 0.01)
     # clean slip-ring modes: most of their kinetic energy on the slip-ring shaft
-    r += [max(0.0, 0.55 - e["sr_share"][d]) / 0.05 for d in "hv"]
-    r.append(max(0.0, 0.002 - e["min_zeta"]) / 0.0005)
+    add("clean SR modes", *[max(0.0, 0.55 - e["sr_share"][d]) / 0.05 for d in "hv"])
+    add("rotor stability", max(0.0, 0.002 - e["min_zeta"]) / 0.0005)
     for nm, (th, tv) in UM_PER_K.items():  # within 10 % of both h and v: aim at the middle
-        r.append((e["um_per_K"][nm][0] - 0.5 * (th + tv)) / (0.5 * (th + tv)) / 0.02)
+        add(f"{nm} um/K", (e["um_per_K"][nm][0] - 0.5 * (th + tv)) / (0.5 * (th + tv)) / 0.02)
     g = e["g"]
     nf = len(G_FORWARD_RPM)
-    r += [max(0.0, 0.05 - x) / 0.02 for x in g.real[:nf]]      # velocity forward below 4950
-    r += [max(0.0, x + 0.05) / 0.02 for x in g.real[nf:]]      # ... backward above
-    r += [max(0.0, x + 0.01) / 0.01 for x in g.imag]           # displacement backward
+    add("loop gain: velocity forward below 4950", *[max(0.0, 0.05 - x) / 0.02 for x in g.real[:nf]])
+    add("loop gain: velocity backward above", *[max(0.0, x + 0.05) / 0.02 for x in g.real[nf:]])
+    add("loop gain: displacement backward", *[max(0.0, x + 0.01) / 0.01 for x in g.imag])
     i38 = G_FORWARD_RPM.index(3800)
     ref = max(g.real[G_FORWARD_RPM.index(n)] for n in (2000, 2500, 3000))
-    r.append(max(0.0, g.real[i38] / ref - STEEP) / 0.05)       # steep rise above SR h
+    add("loop gain: steep rise above SR h", max(0.0, g.real[i38] / ref - STEEP) / 0.05)
     # the stability chart itself (q = 1e-3 1/s): thresholds and spiral directions
     n = np.array(CHART_RPM)
     hd, od = e["chart"]["displacement"]
     hd = np.where(np.isnan(hd), 1e4, hd)
     low = np.log(hd[n <= 3300].min())
     rise = np.mean(np.log(hd[(n >= 3600) & (n <= 4000)])) - low
-    r.append(max(0.0, np.log(3.0) - rise) / 0.1)               # displacement: x3 above SR h
-    r += [min(5.0, max(0.0, x + 0.05) / 0.05) for x in od[np.isfinite(od)]]  # displacement backward
+    add("chart: displacement x3 above SR h", max(0.0, np.log(3.0) - rise) / 0.05)
+    add("chart: displacement backward", *[min(20.0, max(0.0, x + DISP_MARGIN) / 0.01) for x in od[np.isfinite(od)]])
     hv, ov = e["chart"]["velocity"]
-    r += [min(5.0, max(0.0, 0.05 - x) / 0.05 if nn < 4950 else max(0.0, x + 0.05) / 0.05)
-          for nn, x in zip(n, ov) if np.isfinite(x)]              # velocity + below, - above
+    add("chart: velocity + below 4950, - above",
+        *[min(20.0, max(0.0, 0.05 - x) / 0.02 if nn < 4950 else max(0.0, x + 0.05) / 0.02)
+          for nn, x in zip(n, ov) if np.isfinite(x)])
+    # the velocity model at the observed speeds as in the stage-3 model: threshold and
+    # spiral rate / q
+    for (hh, om), (n_, (h0, om0)) in zip(zip(*e["obs"]), sorted(OBS_REF.items())):
+        add(f"velocity threshold at {n_:.0f} rpm vs OBS_REF", np.log(hh / h0) / OBS_TOL)
+        add(f"velocity spiral rate at {n_:.0f} rpm vs OBS_REF", (om / om0 - 1) / OBS_TOL)
     if x is not None:
-        r += list(0.05 * (x - x0))
+        add("pull toward the start", *(PULL * (x - x0)))
+    e["residual_names"] = names
     return np.array(r), e
 
 
@@ -234,6 +281,18 @@ def report(p, e=None):
         th, tv = UM_PER_K[nm]
         print(f"{nm}: {h:.3f} um/K (h) {v:.3f} (v); paper {th} / {tv}; "
               f"err {100 * (h - th) / th:+.1f} % / {100 * (v - tv) / tv:+.1f} %")
+
+
+def print_residuals(r, names):
+    """The residuals (error / scale) grouped by target: count, largest |r|, sum of squares."""
+    groups: dict = {}
+    for nm, v in zip(names, r):
+        groups.setdefault(nm, []).append(float(v))
+    print(f"residuals (error / scale; {len(r)} in all, sum of squares {float(np.sum(np.square(r))):.3g}):")
+    print(f"  {'target':52s} {'n':>3s} {'largest':>8s} {'sum sq':>8s}")
+    for nm, vs in groups.items():
+        big = max(vs, key=abs)
+        print(f"  {nm:52s} {len(vs):3d} {big:8.2f} {sum(v * v for v in vs):8.3g}")
 
 
 _STATE: dict = {}
@@ -315,7 +374,7 @@ def main(argv=None):
         Path(args.params_out).write_text(json.dumps(p, indent=1))
     r, e = residuals(p)
     report(p, e)
-    print("residuals (error / scale):", np.array2string(r, precision=2, max_line_width=100))
+    print_residuals(r, e["residual_names"])
     if args.write:
         out = ROOT / "model" / "machines"
         for q, hdr in ((p, tb.HEADER_450), (modified(p), tb.HEADER_450M)):

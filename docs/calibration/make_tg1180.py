@@ -60,7 +60,8 @@ FIT = [
     (("END", "cxx"), 3e4, 3e6), (("END", "cyy"), 3e4, 3e6),
     (("ped_END", "kx"), 3e8, 8e9), (("ped_END", "ky"), 3e8, 8e9),
     (("ped_NDE", "kx"), 1e9, 2e10), (("ped_NDE", "ky"), 1e9, 2e10),
-    (("sr_od",), 0.30, 0.42),
+    (("sr_od",), 0.30, 0.45),
+    (("sr_span",), 3.0, 4.5),
     (("sr_ring_mass",), 150.0, 500.0),
 ]
 
@@ -84,6 +85,9 @@ def evaluate(p):
     s = tb.load(p)
     e = {}
     for d, (n0, _) in (("v", CRIT_V), ("h", CRIT_H)):
+        m = modes(s, n0 * RPM, 16)
+        i = cal.pick(s, m, p)["SR" + d]
+        e["at_" + d] = (float(m.wd_hz[i]), float(m.damping_ratio[i]))  # at the target crossing speed
         e["crit_" + d] = sr_crossing(s, p, d, [n0 - 150, n0 - 50, n0 + 50, n0 + 150])
     ch = stability_chart(s, np.array(CHECK_RPM) * RPM, mechanisms=("velocity",), q=1e-3, h_max=1e4)
     e["h_vel"] = ch.governing("velocity")
@@ -95,10 +99,9 @@ def evaluate(p):
 
 def residuals(p, x=None, x0=None):
     e = evaluate(p)
-    r = [(e["crit_v"][0] - CRIT_V[0]) / CRIT_V[0] / 0.005 if np.isfinite(e["crit_v"][0]) else 20.0,
-         (e["crit_v"][1] - CRIT_V[1]) / 0.005 if np.isfinite(e["crit_v"][1]) else 20.0,
-         (e["crit_h"][0] - CRIT_H[0]) / CRIT_H[0] / 0.01 if np.isfinite(e["crit_h"][0]) else 20.0,
-         (e["crit_h"][1] - CRIT_H[1]) / 0.02 if np.isfinite(e["crit_h"][1]) else 20.0]
+    # the SR mode's damped frequency equals 1x at the target critical speed
+    r = [(e["at_v"][0] - CRIT_V[0] / 60) / (CRIT_V[0] / 60) / 0.005, (e["at_v"][1] - CRIT_V[1]) / 0.005,
+         (e["at_h"][0] - CRIT_H[0] / 60) / (CRIT_H[0] / 60) / 0.01, (e["at_h"][1] - CRIT_H[1]) / 0.02]
     h, om = np.where(np.isnan(e["h_vel"]), 1e4, e["h_vel"]), e["om_vel"]
     r.append(min(5.0, max(0.0, 0.05 - om[0]) / 0.05) if np.isfinite(om[0]) else 5.0)  # forward 2350
     r.append(min(5.0, max(0.0, om[1] + 0.05) / 0.05) if np.isfinite(om[1]) else 5.0)  # backward 3000

@@ -35,42 +35,37 @@ import numpy as np
 TABLE_RPM = [600, 1200, 1800, 2400, 3000, 3300, 3600, 3900, 4200, 4800, 5400, 6000]
 
 
-# Calibrated parameters of the 450 MVA machine (calibrate_tg450.py --fit prints them;
-# paste them here to ship a refit).
+# Calibrated parameters of the 450 MVA machine (output of calibrate_tg450.py --fit --params-out).
 TG450 = {
     "name": "tg450",
-    "description": "450 MVA 3600 rpm 2-pole H2-cooled generator rotor with slip-ring shaft "
-                   "(Eckert et al.), three plain journal bearings in free-standing pedestals",
-    "rated_rpm": 3600.0,
+    "description": "450 MVA 3600 rpm 2-pole H2-cooled generator rotor with slip-ring shaft (Eckert et al.), three plain journal bearings in free-standing pedestals",
+    "rated_rpm": 3600,
     # --- generator rotor
-    "E": 206e9, "rho": 7850.0, "alpha_th": 12e-6,
-    "body_od": 1.10, "body_length": 5.8, "body_E_factor": 0.631, "body_rho": 7700.0,
-    "journal_od": 0.50, "journal_len": 0.60,
-    "shaft_end_od": 0.50, "shaft_end_len": 0.40,     # DE shaft end (coupling side)
-    "seal_od": 0.536, "seal_len": 1.10,              # H2 seal, fan hub
-    "ew_od": 0.55, "ew_len": 1.00,                  # under the retaining ring
-    "ring_mass": 3000.0, "ring_od": 1.10, "ring_id": 0.75,
-    "fan_mass": 500.0, "fan_od": 1.0,
-    "coupling_mass": 700.0, "coupling_od": 0.9,
-    "flange_od": 0.65, "flange_len": 0.20,
-    # --- slip-ring shaft
-    "sr_od": 0.2965, "sr_span": 2.8,                  # NDE bearing to END bearing
-    "sr1_pos": 1.90, "sr2_pos": 1.34,              # ring centres from the NDE bearing (SR2 nearer mid-span)
-    "ring_width": 0.18, "sr_ring_od": 0.44, "sr_ring_mass": 160.0,
-    "srfan_pos": 0.70, "srfan_mass": 250.0, "srfan_od": 0.80,
-    "end_journal_od": 0.25, "end_journal_len": 0.40, "stub_len": 0.20,
-    "nde_ew_od": 0.55, "nde_seal_od": 0.536,        # NDE shaft end (may differ from the DE end)
-    # --- bearings at rated speed (N/m, N s/m) and their speed exponents
-    "DE": {"kxx": 0.94e9, "kyy": 4.19e9, "kxy": 0.04e9, "kyx": -0.08e9, "cxx": 2.393e6, "cyy": 19.95e6,
-           "cxy": 0.0, "cyx": 0.0, "ek_xx": 0.1, "ek_yy": -0.2, "ek_x": 0.5, "ec": -1.0},
-    "NDE": {"kxx": 1.008e9, "kyy": 5.821e9, "kxy": 0.04e9, "kyx": -0.08e9, "cxx": 2.147e6, "cyy": 3.118e6,
-            "cxy": 0.0, "cyx": 0.0, "ek_xx": 0.1, "ek_yy": -0.2, "ek_x": 0.5, "ec": -1.0},
-    "END": {"kxx": 0.9745e8, "kyy": 9.395e8, "kxy": 0.1e8, "kyx": -0.3e8, "cxx": 1.401e5, "cyy": 5.688e5,
-            "cxy": 0.0, "cyx": 0.0, "ek_xx": 0.0, "ek_yy": 0.2, "ek_x": 0.5, "ec": -1.0},
-    # --- pedestals (kg, N/m, N s/m)
-    "ped_DE": {"mx": 6000.0, "my": 6000.0, "kx": 0.8091e9, "ky": 1.117e9, "zeta": 0.03},
-    "ped_NDE": {"mx": 6000.0, "my": 6000.0, "kx": 2.56e9, "ky": 3.979e9, "zeta": 0.03},
-    "ped_END": {"mx": 1500.0, "my": 1500.0, "kx": 1.286e9, "ky": 2.263e9, "zeta": 0.03},
+    "E": 2.06e+11, "rho": 7850, "alpha_th": 1.2e-05,
+    "body_od": 1.1, "body_length": 5.8, "body_E_factor": 0.6966, "body_rho": 7700,  # equivalent body section
+    "journal_od": 0.5, "journal_len": 0.6,
+    "shaft_end_od": 0.5, "shaft_end_len": 0.4,  # DE shaft end (coupling side)
+    "seal_od": 0.4981, "seal_len": 1.1,  # H2 seal and fan hub
+    "ew_od": 0.5516, "ew_len": 1,  # shaft under the retaining ring
+    "nde_ew_od": 0.5537, "nde_seal_od": 0.5017,  # the NDE shaft end may differ from the DE end
+    "ring_mass": 3000, "ring_od": 1.1, "ring_id": 0.75,  # retaining ring + end winding, per end
+    "fan_mass": 500, "fan_od": 1,
+    "coupling_mass": 700, "coupling_od": 0.9,
+    "flange_od": 0.65, "flange_len": 0.2,  # coupling flange to the slip-ring shaft
+    # --- slip-ring shaft (positions from the NDE bearing)
+    "sr_od": 0.3154, "sr_span": 2.78,  # span = NDE bearing to END bearing
+    "sr1_pos": 1.925, "sr2_pos": 1.112,  # ring centres
+    "ring_width": 0.18, "sr_ring_od": 0.4302, "sr_ring_mass": 228.8,  # seat = ring width; D = ring OD
+    "srfan_pos": 1.086, "srfan_mass": 308.7, "srfan_od": 0.8,
+    "end_journal_od": 0.2341, "end_journal_len": 0.4, "stub_len": 0.2,
+    # --- bearings at rated speed (N/m, N s/m); speed exponents ek_*, ec (k ~ n^ek, c ~ n^ec)
+    "DE": {"kxx": 1.096e+09, "kyy": 3.993e+09, "kxy": 4e+07, "kyx": -8e+07, "cxx": 1.729e+06, "cyy": 1.618e+07, "cxy": 0, "cyx": 0, "ek_xx": 0.1, "ek_yy": -0.2, "ek_x": 0.5, "ec": -1},
+    "NDE": {"kxx": 5.878e+08, "kyy": 6.568e+09, "kxy": 4e+07, "kyx": -8e+07, "cxx": 1.453e+06, "cyy": 5.75e+06, "cxy": 0, "cyx": 0, "ek_xx": 0.1, "ek_yy": -0.2, "ek_x": 0.5, "ec": -1},
+    "END": {"kxx": 2.463e+08, "kyy": 1.035e+09, "kxy": 1e+07, "kyx": -3e+07, "cxx": 1.637e+05, "cyy": 1.165e+06, "cxy": 0, "cyx": 0, "ek_xx": 0, "ek_yy": 0.2, "ek_x": 0.5, "ec": -1.055},
+    # --- pedestals (kg, N/m); zeta = damping as a fraction of the pedestal's own critical
+    "ped_DE": {"mx": 6000, "my": 6000, "kx": 1.399e+09, "ky": 9.528e+08, "zeta": 0.03},
+    "ped_NDE": {"mx": 6000, "my": 6000, "kx": 3.108e+09, "ky": 5.125e+09, "zeta": 0.03},
+    "ped_END": {"mx": 1500, "my": 1500, "kx": 7.392e+08, "ky": 3.78e+09, "zeta": 0.03},
     "mesh": 0.2,
 }
 
@@ -330,38 +325,37 @@ def classify(system, m, body, z_split):
     return out
 
 
-# ------------------------------------------------------------------ 1180 MVA machine
-# Parameters of the 1180 MVA, 3000 rpm machine (make_tg1180.py --fit prints them).
+# Parameters of the 1180 MVA, 3000 rpm machine (output of make_tg1180.py --fit --params-out).
 TG1180 = {
     "name": "tg1180",
-    "description": "1180 MVA 3000 rpm 2-pole H2-cooled generator rotor with slip-ring shaft "
-                   "(Eckert et al., second case), three plain journal bearings in free-standing pedestals",
-    "rated_rpm": 3000.0,
-    "E": 206e9, "rho": 7850.0, "alpha_th": 12e-6,
-    "body_od": 1.25, "body_length": 7.4, "body_E_factor": 0.68, "body_rho": 7700.0,
-    "journal_od": 0.60, "journal_len": 0.70,
-    "shaft_end_od": 0.60, "shaft_end_len": 0.45,
-    "seal_od": 0.60, "seal_len": 1.30,
-    "ew_od": 0.66, "ew_len": 1.20,
-    "nde_ew_od": 0.66, "nde_seal_od": 0.62,
-    "ring_mass": 6000.0, "ring_od": 1.25, "ring_id": 0.85,
-    "fan_mass": 800.0, "fan_od": 1.15,
-    "coupling_mass": 1200.0, "coupling_od": 1.1,
-    "flange_od": 0.75, "flange_len": 0.25,
-    "sr_od": 0.34, "sr_span": 4.0,
-    "sr1_pos": 2.75, "sr2_pos": 1.65,
-    "ring_width": 0.22, "sr_ring_od": 0.52, "sr_ring_mass": 350.0,
-    "srfan_pos": 1.7, "srfan_mass": 450.0, "srfan_od": 0.95,
+    "description": "1180 MVA 3000 rpm 2-pole H2-cooled generator rotor with slip-ring shaft (Eckert et al., second case), three plain journal bearings in free-standing pedestals",
+    "rated_rpm": 3000,
+    # --- generator rotor
+    "E": 2.06e+11, "rho": 7850, "alpha_th": 1.2e-05,
+    "body_od": 1.25, "body_length": 7.4, "body_E_factor": 0.9, "body_rho": 7700,  # equivalent body section
+    "journal_od": 0.6, "journal_len": 0.7,
+    "shaft_end_od": 0.6, "shaft_end_len": 0.45,  # DE shaft end (coupling side)
+    "seal_od": 0.6, "seal_len": 1.3,  # H2 seal and fan hub
+    "ew_od": 0.66, "ew_len": 1.2,  # shaft under the retaining ring
+    "nde_ew_od": 0.66, "nde_seal_od": 0.62,  # the NDE shaft end may differ from the DE end
+    "ring_mass": 6000, "ring_od": 1.25, "ring_id": 0.85,  # retaining ring + end winding, per end
+    "fan_mass": 800, "fan_od": 1.15,
+    "coupling_mass": 1200, "coupling_od": 1.1,
+    "flange_od": 0.75, "flange_len": 0.25,  # coupling flange to the slip-ring shaft
+    # --- slip-ring shaft (positions from the NDE bearing)
+    "sr_od": 0.3, "sr_span": 3.928,  # span = NDE bearing to END bearing
+    "sr1_pos": 2.75, "sr2_pos": 1.65,  # ring centres
+    "ring_width": 0.22, "sr_ring_od": 0.52, "sr_ring_mass": 432.3,  # seat = ring width; D = ring OD
+    "srfan_pos": 1.7, "srfan_mass": 450, "srfan_od": 0.95,
     "end_journal_od": 0.28, "end_journal_len": 0.45, "stub_len": 0.25,
-    "DE": {"kxx": 2.0e9, "kyy": 7e9, "kxy": 0.07e9, "kyx": -0.14e9, "cxx": 3e6, "cyy": 2e7,
-           "cxy": 0.0, "cyx": 0.0, "ek_xx": 0.1, "ek_yy": -0.2, "ek_x": 0.5, "ec": -1.0},
-    "NDE": {"kxx": 1.2e9, "kyy": 9e9, "kxy": 0.07e9, "kyx": -0.14e9, "cxx": 2.4e6, "cyy": 1e7,
-            "cxy": 0.0, "cyx": 0.0, "ek_xx": 0.1, "ek_yy": -0.2, "ek_x": 0.5, "ec": -1.0},
-    "END": {"kxx": 3.0e8, "kyy": 1.2e9, "kxy": 0.1e8, "kyx": -0.3e8, "cxx": 2.5e5, "cyy": 1e6,
-            "cxy": 0.0, "cyx": 0.0, "ek_xx": 0.0, "ek_yy": 0.2, "ek_x": 0.5, "ec": -1.0},
-    "ped_DE": {"mx": 9000.0, "my": 9000.0, "kx": 2.5e9, "ky": 2.5e9, "zeta": 0.03},
-    "ped_NDE": {"mx": 9000.0, "my": 9000.0, "kx": 5e9, "ky": 9e9, "zeta": 0.03},
-    "ped_END": {"mx": 2000.0, "my": 2000.0, "kx": 1.5e9, "ky": 4e9, "zeta": 0.03},
+    # --- bearings at rated speed (N/m, N s/m); speed exponents ek_*, ec (k ~ n^ek, c ~ n^ec)
+    "DE": {"kxx": 2e+09, "kyy": 7e+09, "kxy": 7e+07, "kyx": -1.4e+08, "cxx": 3e+06, "cyy": 2e+07, "cxy": 0, "cyx": 0, "ek_xx": 0.1, "ek_yy": -0.2, "ek_x": 0.5, "ec": -1},
+    "NDE": {"kxx": 6.377e+08, "kyy": 3.548e+09, "kxy": 7e+07, "kyx": -1.4e+08, "cxx": 2.4e+06, "cyy": 1e+07, "cxy": 0, "cyx": 0, "ek_xx": 0.1, "ek_yy": -0.2, "ek_x": 0.5, "ec": -1},
+    "END": {"kxx": 3.674e+08, "kyy": 2.48e+09, "kxy": 1e+07, "kyx": -3e+07, "cxx": 4.052e+05, "cyy": 3.074e+05, "cxy": 0, "cyx": 0, "ek_xx": 0, "ek_yy": 0.2, "ek_x": 0.5, "ec": -1},
+    # --- pedestals (kg, N/m); zeta = damping as a fraction of the pedestal's own critical
+    "ped_DE": {"mx": 9000, "my": 9000, "kx": 2.5e+09, "ky": 2.5e+09, "zeta": 0.03},
+    "ped_NDE": {"mx": 9000, "my": 9000, "kx": 4.324e+09, "ky": 3.118e+09, "zeta": 0.03},
+    "ped_END": {"mx": 2000, "my": 2000, "kx": 1.377e+09, "ky": 4.024e+09, "zeta": 0.03},
     "mesh": 0.2,
 }
 
