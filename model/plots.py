@@ -17,6 +17,7 @@ MECH_RATIO = {"displacement": r"$p\Omega/q$", "velocity": r"$p\Omega^2/q$", "acc
 MECH_CASE = {"displacement": "a", "velocity": "b", "acceleration": "c"}
 DPI = 150
 FIGSIZE = (8.0, 6.0)
+HEAVY_DAMPING = 0.3  # Campbell plot: 1x crossings of modes damped more than this are not circled
 
 
 def _pyplot():
@@ -243,10 +244,12 @@ def plot_campbell(campbell, path, rated_rpm=None, title=None, compare=None):
     style = [Line2D([], [], color="0.3", ls="-", label="forward whirl"),
              Line2D([], [], color="0.3", ls="--", label="backward whirl"),
              Line2D([], [], color="0.2", lw=1.0, label="1x (synchronous)"),
-             Line2D([], [], marker="o", mfc="none", mec="black", ls="none", label="critical speed")]
+             Line2D([], [], marker="o", mfc="none", mec="black", ls="none", label="critical speed"),
+             Line2D([], [], marker="x", color="0.55", ls="none",
+                    label=f"1x crossing, damping > {100 * HEAVY_DAMPING:.0f} %")]
     if rated_rpm is not None:
         style.append(Line2D([], [], color="0.25", ls=":", lw=1.4, label="rated speed"))
-    fig.legend(handles=mode_handles + style, loc="outside lower center", ncol=5 if compare is None else 7,
+    fig.legend(handles=mode_handles + style, loc="outside lower center", ncol=5 if compare is None else 8,
                fontsize=7, frameon=False)
     name = campbell.machine or "machine"
     if compare is not None:
@@ -302,11 +305,16 @@ def _campbell_panels(ax1, ax2, campbell, rated_rpm, top, zmax):
     i1 = int(0.3 * (ns - 1))
     ax1.annotate("1x", (rpm[i1], rpm[i1]), xytext=(-4, 4), textcoords="offset points", fontsize=9,
                  ha="right", va="bottom", color="0.2")
-    for n, c in enumerate(campbell.critical_speeds):
+    n = 0
+    for c in campbell.critical_speeds:
         r = c["speed_rpm"]
+        if c["damping_ratio"] > HEAVY_DAMPING:  # no resonance peak: a grey cross, no label
+            ax1.plot(r, r, "x", color="0.55", ms=5, mew=1.0, zorder=4)
+            continue
+        n += 1
         ax1.plot(r, r, "o", mfc="none", mec="black", ms=7, mew=1.3, zorder=5)
         ax2.plot(r, 100 * c["damping_ratio"], "o", mfc="none", mec="black", ms=6, mew=1.2, zorder=5)
-        off, ha = ((7, -9), "left") if n % 2 == 0 else ((-7, 7), "right")
+        off, ha = ((7, -9), "left") if n % 2 == 1 else ((-7, 7), "right")
         ax1.annotate(f"{r:.0f}", (r, r), xytext=off, textcoords="offset points", fontsize=7, color="0.2",
                      ha=ha, va="center")
     if rated_rpm is not None:
