@@ -233,6 +233,8 @@ def generate_case(rng, machine=None, *, hide_prob=0.1, n_speeds=None, n_probes=N
     cand_hot = None
     if hidden:
         cand_hot = [n for n in names if n not in fam]
+        if not cand_hot:  # one family only (tg450: SR1+SR2): nothing left to hide it among
+            hidden, cand_hot = False, None
     truth = {"machine": machine, "family": "+".join(fam), "active": active, "mechanism": mech, "q": q, "p": p,
              "speeds_rpm": rpm.tolist(), "eigs": truth_eigs, "hidden": hidden, "n_probes": npr}
     return system, obs, truth, cand_hot
