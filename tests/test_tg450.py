@@ -151,6 +151,27 @@ def in_phase(shape):
 # ----------------------------------------------------------------------------- tg450
 
 
+def test_tg450_layout_hot_spots_and_probes(machines):
+    """Three bearings on pedestals, the two slip rings as hot spots, the paper's probes."""
+    s = machines["tg450"]
+    assert s.rated_speed == pytest.approx(3600 * RPM)
+    assert len(s.bearing_nodes) == 3 and s.M.shape[0] - s.rotor_dofs == 6  # 3 pedestals x (x, y)
+    assert [h.name for h in s.hotspots] == ["SR1", "SR2"]
+    z_nde, z_end = _geometry(s)[1:]
+    nr = s.rotor_dofs
+    probes = {p.name: p for p in s.probes}
+    expected = {f"{b} {a}" for b in ("DE", "NDE", "END") for a in "XY"} | {"NDE H", "DE pedestal H"}
+    assert expected <= set(probes)
+    for name in expected - {"DE pedestal H"}:  # shaft relative to its pedestal
+        c = probes[name].c
+        assert np.abs(c[:nr]).sum() > 0 and np.abs(c[nr:]).sum() > 0
+        assert np.isclose(c[:nr].sum(), -c[nr:].sum())
+    c = probes["DE pedestal H"].c  # absolute pedestal motion, horizontal
+    assert np.abs(c[:nr]).sum() == 0 and np.abs(c[nr:]).sum() > 0
+    for h in s.hotspots:  # on the slip-ring shaft, between the NDE and END bearings
+        assert z_nde < h.z < z_end
+
+
 def test_table2_modes_at_rated_speed(machines):
     got = table2_modes(machines["tg450"])
     for lab, (f, zeta) in TABLE2.items():
