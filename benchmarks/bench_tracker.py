@@ -25,7 +25,9 @@
      <= 1.5 (CRB: full Fisher information of c, b, alpha, omega with c unknown, for the
      same sample times from the onset to one turn after, :func:`monitor.crb.crb`);
    - no ``spiral confirmed`` in the no-spiral data (nor before the onset of a spiral case);
-   - replay throughput >= 20,000 vectors/s per core (the tracker's loop only, CPU time).
+   - replay throughput >= 20,000 vectors/s per core (the tracker's loop only, CPU time);
+   - (no target) the end of a spiral: latency from the heat input stopping (the vector then
+     returns along a straight line) to ``spiral ended``, on 40 cases (:func:`build_end_cases`).
 
     python benchmarks/bench_tracker.py [--workers 2] [--cases N] [--days-scale 1] [--json] [--list]
 
@@ -96,7 +98,7 @@ def _times(rng, t_end, dt, jitter):
 
 
 def spiral_samples(case):
-    """(samples, truth) of one matrix case."""
+    """(samples, truth) of one matrix case (or of an end case, :func:`build_end_cases`)."""
     rng = np.random.default_rng(case["seed"])
     P = case["period_s"]
     om = case["direction"] * 2 * math.pi / P
@@ -105,8 +107,11 @@ def spiral_samples(case):
     n = case["n_probes"]
     sig = case["sigma_um"]
     pre = case["pre_turns"] * P
-    t_end = pre + case["post_turns"] * P
+    off = case.get("off_turns")  # end case: the heat input stops off_turns after the onset
+    t_end = pre + (case["post_turns"] if off is None else off + case["after_turns"]) * P
     ts = T0 + pre
+    t_off = ts + off * P if off is not None else math.inf
+    q = 1.0 / (case["tau_turns"] * P) if off is not None else 0.0
     c0 = rng.uniform(20, 80, n) * np.exp(1j * rng.uniform(0, 2 * math.pi, n))
     u = np.r_[1.0, rng.uniform(0.4, 1.0, n - 1)]
     b = case["snr"] * sig * u * np.exp(1j * rng.uniform(0, 2 * math.pi, n))
@@ -121,11 +126,14 @@ def spiral_samples(case):
         t = times[j]
         tau = t - ts
         z = np.where(tau < 0, c0[j], c[j] + b[j] * np.exp(lam * np.maximum(tau, 0)))
+        if off is not None:  # no more rotation: the bow decays, the vector returns straight to c0
+            z_off = c[j] + b[j] * np.exp(lam * (t_off - ts))
+            z = np.where(t < t_off, z, c0[j] + (z_off - c0[j]) * np.exp(-q * np.maximum(t - t_off, 0.0)))
         z = z + sig / math.sqrt(2) * (rng.standard_normal(t.size) + 1j * rng.standard_normal(t.size))
         rows += [(float(tk), j, complex(zk)) for tk, zk in zip(t, z)]
     rows.sort(key=lambda r: (r[0], r[1]))
     samples = [Sample.from_phasor(t, f"P{j}", z, SPEED) for (t, j, z) in rows]
-    return samples, {"ts": ts, "omega": om, "alpha": al, "b": b, "c": c, "times": times, "sigma": sig}
+    return samples, {"ts": ts, "omega": om, "alpha": al, "b": b, "c": c, "times": times, "sigma": sig, "t_off": t_off}
 
 
 def run_case(case):
@@ -183,6 +191,51 @@ def run_case(case):
     except Exception as err:  # noqa: BLE001 - recorded, reported as a batch failure
         out["batch_error"] = f"{type(err).__name__}: {err}"
         out["batch_e_omega"] = out["batch_e_alpha"] = math.nan
+    return out
+
+
+# =========================================================================== end of a spiral
+
+
+def build_end_cases(cases: list, seed: int = 20261213) -> list:
+    """Spiral cases whose heat input stops: one per combination of direction, growth and
+    size (40), each from another replicate of the matrix. The spiral turns for one turn
+    after its onset; then the rotation stops and every vector returns along a straight
+    line to where it started, z_j = c0_j + (z_j(t_off) - c0_j) exp(-(t - t_off) / tau),
+    with tau log-uniform from 1/20 to 1/2 of the period (the bow's thermal time constant;
+    the paper test has 0.11). The run goes on for one more turn."""
+    rng = np.random.default_rng(seed)
+    n_combo = len(DIRECTIONS) * len(GROWTHS) * len(SNRS)
+    out = []
+    for i in range(n_combo):
+        c = dict(cases[(i % REPLICATES) * n_combo + i])
+        c.update(id=len(out), matrix_id=c["id"], off_turns=1.0, after_turns=1.0,
+                 tau_turns=round(float(np.exp(np.log(0.05) + rng.random() * np.log(10.0))), 4))
+        out.append(c)
+    return out
+
+
+def run_end_case(case):
+    """Latency (turns) from the end of the heat input to ``spiral ended``."""
+    samples, tr = spiral_samples(case)
+    trk = SpiralTracker(TrackerConfig())
+    c0 = time.process_time()
+    for s in samples:
+        trk.update(s)
+    cpu = time.process_time() - c0
+    P, t_off = case["period_s"], tr["t_off"]
+    al = trk.alarms
+    conf = [a for a in al if a.kind == "confirmed" and tr["ts"] <= a.t < t_off]
+    ends = [a for a in al if a.kind == "ended"]
+    out = {"id": case["id"], "snr": case["snr"], "vectors": len(samples), "cpu_s": cpu,
+           "confirmed_before_off": bool(conf), "ended_before_off": 0, "latency_turns": math.nan,
+           "reconfirmed_after_off": 0}
+    if conf:
+        early = [a for a in ends if conf[0].t < a.t < t_off]
+        late = [a for a in ends if a.t >= t_off]
+        out["ended_before_off"] = len(early)
+        out["latency_turns"] = (late[0].t - t_off) / P if late else math.inf
+        out["reconfirmed_after_off"] = sum(1 for a in al if a.kind == "confirmed" and late and a.t > late[0].t)
     return out
 
 
@@ -378,8 +431,10 @@ def main(argv=None):
         for c in cases:
             print(json.dumps(c))
         return 0
+    end_cases = build_end_cases(cases)
     if opts.cases is not None:
         cases = cases[: opts.cases]
+        end_cases = end_cases[: max(opts.cases // 8, 1)]
     streams = no_spiral_streams(opts.days_scale)
     wall = time.perf_counter()
     if opts.workers > 1:
@@ -387,12 +442,15 @@ def main(argv=None):
 
         with get_context("fork").Pool(opts.workers) as pool:
             st_async = pool.map_async(run_stream, streams, chunksize=1)
+            end_async = pool.map_async(run_end_case, end_cases, chunksize=1)
             res = pool.map(run_case, sorted(cases, key=lambda c: -c["period_s"] / c["dt_s"] * c["n_probes"]),
                            chunksize=1)
             st = st_async.get()
+            ends = end_async.get()
     else:
         res = [run_case(c) for c in cases]
         st = [run_stream(s) for s in streams]
+        ends = [run_end_case(c) for c in end_cases]
     res.sort(key=lambda r: r["id"])
     tp = throughput()
     wall = time.perf_counter() - wall
@@ -436,6 +494,16 @@ def main(argv=None):
         "no 'spiral confirmed' in no-spiral data": (false_ns + false_pre, false_ns + false_pre == 0),
         "throughput >= 20,000 vectors/s (replay, 1 core)": (tp["per_s"], tp["per_s"] >= 20000),
     }
+    e_conf = [r for r in ends if r["confirmed_before_off"]]
+    e_big = [r for r in e_conf if r["snr"] >= 5]
+    end = {"cases": len(ends), "confirmed_before_off": len(e_conf),
+           "latency_median_turns": _pct([r["latency_turns"] for r in e_conf], 50),
+           "latency_p95_turns": _pct([r["latency_turns"] for r in e_conf], 95),
+           "latency_median_turns_snr5": _pct([r["latency_turns"] for r in e_big], 50),
+           "latency_p95_turns_snr5": _pct([r["latency_turns"] for r in e_big], 95),
+           "not_ended": sum(1 for r in e_conf if not math.isfinite(r["latency_turns"])),
+           "ended_before_off": sum(r["ended_before_off"] for r in e_conf),
+           "reconfirmed_after_off": sum(r["reconfirmed_after_off"] for r in e_conf), "per_case": ends}
     out = {
         "cases": len(res), "confirmed": len(conf), "direction_accuracy": dir_acc,
         "delay_median_turns": med, "delay_p95_turns": p95, "delay_cases": len(big),
@@ -444,7 +512,7 @@ def main(argv=None):
         "batch_rms_e_alpha": float(np.sqrt(np.mean(bea[bok] ** 2))) if bok.any() else math.nan,
         "by_snr": by_snr, "no_spiral_days": days, "false_confirmed_no_spiral": false_ns,
         "false_confirmed_before_onset": false_pre, "streams": st, "throughput": tp,
-        "matrix_vectors_per_cpu_s": vec / cpu if cpu > 0 else math.nan, "wall_s": wall,
+        "matrix_vectors_per_cpu_s": vec / cpu if cpu > 0 else math.nan, "wall_s": wall, "end": end,
         "targets": {k: {"value": v, "pass": bool(p)} for k, (v, p) in targets.items()},
         "per_case": res,
     }
@@ -470,6 +538,11 @@ def main(argv=None):
     for s in st:
         print(f"  no-spiral '{s['name']}': {s['days']:.1f} d, {s['vectors']} vectors, alarms {s['alarms']}, "
               f"{s['vectors'] / max(s['cpu_s'], 1e-9):.0f} vectors/s")
+    print(f"end of a spiral ({end['cases']} cases, heat input off after one turn, {end['confirmed_before_off']} "
+          f"confirmed before): latency to 'spiral ended' median {end['latency_median_turns']:.3f} turn, p95 "
+          f"{end['latency_p95_turns']:.3f} (|b| >= 5 sigma: {end['latency_median_turns_snr5']:.3f}, "
+          f"{end['latency_p95_turns_snr5']:.3f}); not ended within a turn {end['not_ended']}, ended before the "
+          f"switch-off {end['ended_before_off']}, confirmed again after the end {end['reconfirmed_after_off']}")
     print(f"throughput: {tp['per_s']:.0f} vectors/s ({tp['probes']} probes, {tp['dt_s']:.0f} s, {tp['vectors']} "
           f"vectors); whole benchmark {out['matrix_vectors_per_cpu_s']:.0f} vectors/s per core")
     for k, (v, p) in targets.items():

@@ -60,7 +60,7 @@ from scipy.stats import norm as _norm
 
 from model.errors import SpiralwatchError
 
-from .batch import fit_drift, lambda_grid, profile_onset, refine_onset, reframe, screen
+from .batch import fit_drift, fit_window, lambda_grid, phi, profile_onset, refine_onset, reframe, screen
 
 __all__ = ["Alarm", "Forecast", "SpiralEstimate", "SpiralTracker", "TrackerConfig", "TrackerError", "STATES",
            "ALARM_KINDS", "transition", "transition_jacobian"]
@@ -668,6 +668,7 @@ class SpiralTracker:
         self._start_segment_state()
         self._version = 0
         self._est_cache = None
+        self._fit_cache = None  # (fit, T, Z, W) of the last moving refit; transient, used within one bin
 
     def _start_segment_state(self):
         n = len(self._probes)
@@ -1475,6 +1476,12 @@ class SpiralTracker:
         K = n_rows - bisect.bisect_left(self._rows_t, reg["t_start"] - 1e-9)
         if K < 6:
             return False
+        if self._state == CONFIRMED and self._confirmed_period:
+            # the end of a confirmed spiral becomes decidable when the regime has seen a quarter
+            # of the period (the hysteresis in _detect): look then, not at the next geometric refit
+            t_end = reg["t_start"] + 0.25 * self._confirmed_period
+            if reg.get("refit_t", math.inf) < t_end <= self._rows_t[-1]:
+                return True
         last = reg["rows_at_refit"]
         if last == 0 or K - last >= max(16, int(0.1 * self._window_s() / self._bin_s)):
             return True
@@ -1498,10 +1505,12 @@ class SpiralTracker:
         """
         cfg = self.config
         reg = self._reg
+        self._fit_cache = None
         n_rows = len(self._rows_t)
         K_all = n_rows - bisect.bisect_left(self._rows_t, reg["t_start"] - 1e-9)
         reg["rows_at_refit"] = K_all
         reg["refit_bin"] = self._nbins
+        reg["refit_t"] = self._rows_t[-1] if n_rows else reg["t_start"]
         reg["post_at_refit"] = n_rows - bisect.bisect_left(self._rows_t, reg["onset"])
         if K_all < 6:
             return False
@@ -1592,8 +1601,106 @@ class SpiralTracker:
             self._new_regime_at(t_set, reason="settled")
             self._refit("settled")
 
+    _SPLIT_CANDIDATES = 16  # change times tried by _split_time (Bonferroni factor of its test)
+
+    def _split_time(self, t_c):
+        """Where the regime's model, just refitted, stops explaining the data; None if it does.
+
+        A likelihood-ratio test of one model over the window against the same model with a
+        second, free copy (own p_j, v_j, lambda) from a change time t_k on. The refit's
+        residual sum of squares on the rows from t_k, less that of a separate fit of those
+        rows, is a lower bound of the likelihood ratio (the rows before t_k keep the joint
+        fit). Without a change it is at most chi2 with 2 (2 n + 1) real degrees of freedom.
+        t_k is tried at times geometric back from now to the fitted onset and at the
+        departure time t_c; the test is at ``change_probability`` / 16 (Bonferroni over the
+        candidates), deflated by the separate fit's own misfit. Only a refit whose misfit is
+        significant is tested: a model that explains all the data needs no new regime. A
+        significant change is dated by maximum likelihood (the rows before t_k refitted too,
+        onset kept; coarse, then around the best), and the new regime starts there once the
+        date is interior and the same as at the previous look (else the next bin looks again,
+        at most 12 times). The departure detector alone does not date such a change: it
+        restarts after each departure, so its windows only reach back to the last one.
+
+        This finds the end of a spiral when the vector then moves on a line (the heat input
+        stops, the bow decays without turning): a large spiral absorbs such a return in a
+        slow misfit far below ``max_misfit`` of its rotating power, so the misfit guard alone
+        finds the end only after the return.
+        """
+        fc, self._fit_cache = self._fit_cache, None
+        reg = self._reg
+        if fc is None or not reg["moving"] or not reg.get("inflated"):
+            return None
+        cfg = self.config
+        fit, T, Z, W = fc
+        K = T.shape[0]
+        rows_t = self._rows_t[-K:]
+        k_lo = bisect.bisect_right(rows_t, fit.onset) + 1  # the change comes after the onset
+        k_hi = K - 4  # at least 4 rows for the separate fit
+        if k_hi < k_lo:
+            return None
+        res = np.where(W > 0, Z - fit.p[None, :] - fit.v[None, :] * phi(fit.lam, np.maximum(T - fit.onset, 0.0)), 0.0)
+        r2 = (W * np.abs(res) ** 2).sum(axis=1)
+        tail = np.cumsum(r2[::-1])[::-1]  # joint RSS from row k on
+        cnt = np.cumsum((W > 0)[::-1], axis=0)[::-1]  # cells per probe from row k on
+        p = cfg.change_probability / self._SPLIT_CANDIDATES
+        bounds = (-cfg.alpha_max, cfg.alpha_grow_max, cfg.omega_max)
+        post, full = {}, {}
+
+        def sep(k):  # the separate fit of the rows from k on
+            if k not in post:
+                Tp, Zp, Wp = T[k:], Z[k:], W[k:]
+                t_on = min(float(rows_t[k]), float(Tp[Wp > 0].min()))
+                span = max(rows_t[-1] - t_on, self._bin_s)
+                starts = [fit.lam, complex(-2.0 / span, 0.0)] + [f.lam for f in post.values()][-1:]
+                post[k] = fit_window(Tp, Zp, Wp, onset=t_on, starts=starts, bounds=bounds)
+            return post[k]
+
+        def lower(k):  # test: the bound with the joint fit kept before k, over its threshold
+            n_act = int((cnt[k] >= 3).sum())
+            if not n_act:
+                return 0.0
+            thr = self._chi2_thr(p, 2 * (2 * n_act + 1))
+            if 2.0 * tail[k] <= thr:
+                return 0.0  # the separate fit cannot gain enough
+            f = sep(k)
+            return 2.0 * max(tail[k] - f.rss, 0.0) / max(f.inflation, 1.0) / thr
+
+        def gain(k):  # dating: the full ratio, the rows before k refitted too (onset kept)
+            if k not in full:
+                f = sep(k)
+                pre = fit_window(T[:k], Z[:k], W[:k], onset=fit.onset, starts=[fit.lam], bounds=bounds)
+                full[k] = (tail[0] - pre.rss - f.rss) / max(f.inflation, pre.inflation, 1.0)
+            return full[k]
+
+        cand = {K - max(int(round((K - k_lo) / 2.0**j)), 4) for j in range(1, 9)}
+        cand.add(bisect.bisect_left(rows_t, t_c - 1e-9))
+        cand = sorted(k for k in cand if k_lo <= k <= k_hi)
+        if not cand or not any(lower(k) > 1.0 for k in reversed(cand)):  # latest (smallest) first
+            reg["split_waits"], reg["split_at"] = 0, None
+            return None
+        # the change is significant: date it by maximum likelihood (coarse, then around the best)
+        g = [gain(k) for k in cand]
+        i = int(np.argmax(g))
+        lo, hi = cand[max(i - 1, 0)], cand[min(i + 1, len(cand) - 1)]
+        for k in np.unique(np.linspace(lo, hi, 9).round().astype(int)):
+            gain(int(k))
+        k_best = max(full, key=lambda k: full[k])
+        t_best, t_prev = float(rows_t[k_best]), reg.get("split_at")
+        reg["split_at"] = t_best
+        stable = t_prev is not None and abs(t_best - t_prev) <= 1.5 * self._bin_s
+        if (k_best >= k_hi - 1 or not stable) and reg.get("split_waits", 0) < 12:
+            # dated at the last possible row (the change may be later still: the separate fit
+            # needs 4 rows after it), or not where the last look dated it: with few rows after
+            # the change its date is poorly determined, and a new regime that starts too early
+            # holds a piece of the old motion. Look again at the next bin.
+            reg["split_waits"] = reg.get("split_waits", 0) + 1
+            reg["split_retry"] = t_c
+            return None
+        return t_best
+
     def _set_fit(self, fit, z, fit0, T, Z, W):
         reg = self._reg
+        self._fit_cache = (fit, T, Z, W)
         reg["prev_sign"] = reg.get("sign", 0)
         reg["sign"] = 1 if fit.lam.imag > 0 else -1
         reg["post_at_refit"] = len(self._rows_t) - bisect.bisect_left(self._rows_t, fit.onset)
@@ -1708,6 +1815,10 @@ class SpiralTracker:
             dep = True
             t_c = self._forced_departure if t_c is None else min(t_c, self._forced_departure)
             self._forced_departure = None
+        if reg.get("split_retry") is not None:  # a change dated at the last row: look again now
+            dep = True
+            t_c = reg["split_retry"] if t_c is None else min(t_c, reg["split_retry"])
+            reg["split_retry"] = None
         if dep:
             self._counts["departures"] += 1
             self._dep = self._new_detector()
@@ -1718,8 +1829,12 @@ class SpiralTracker:
                 # re-linearise first; a fresh regime only if the refit cannot explain the recent data
                 refitted = self._refit("departure")
                 young = self._nbins - reg.get("born", -10**9) < 16
-                if not reg["adequate"] and not young and t_c is not None and t_c > reg["t_start"]:
-                    self._new_regime_at(t_c, reason="departure")
+                t_new = None
+                if not young and t_c is not None and t_c > reg["t_start"]:
+                    # the misfit guard, or a change in the recent data that the refit cannot absorb
+                    t_new = t_c if not reg["adequate"] else self._split_time(t_c)
+                if t_new is not None:
+                    self._new_regime_at(t_new, reason="departure")
                     refitted = self._refit("departure")
             else:
                 reg["search"] = True
@@ -1818,7 +1933,8 @@ class SpiralTracker:
                 self._update_forecast()
                 self._alarm(t, "confirmed", self._probe_names(), self._reason("spiral direction changed", z_w, turned))
             elif suspect and sgn == (1 if self._direction == "forward" else -1):
-                self._confirmed_period = 2 * math.pi / abs(om)
+                if confirm:  # the period that sets the hysteresis below only from a fit that would confirm
+                    self._confirmed_period = 2 * math.pi / abs(om)
                 self._update_forecast()
             else:
                 # hysteresis: the regime must have seen a quarter of the last period without rotation

@@ -403,6 +403,54 @@ def test_brush_events_accepted():
     assert abs(est.t0 - tr["ts"]) < 60
 
 
+def spiral_then_off(period=1200.0, direction=1, growth=2.0, snr=20.0, dt=10.0, n=2, sigma=0.5, pre=600.0,
+                    turns_on=1.0, tau_turns=0.1, turns_after=0.6, seed=0, jitter=0.4):
+    """A spiral whose heat input stops turns_on after its onset: the rotation stops and each
+    vector returns along a straight line to where it started (time constant tau_turns x period),
+    as after brushes out in the paper test. Returns (samples, t_off)."""
+    rng = np.random.default_rng(seed)
+    lam = complex(math.log(growth) / period, direction * 2 * math.pi / period)
+    ts = T0 + pre
+    t_off = ts + turns_on * period
+    q = 1.0 / (tau_turns * period)
+    k = int((pre + (turns_on + turns_after) * period) / dt)
+    t = T0 + np.cumsum(dt * (1 + jitter * rng.uniform(-1, 1, k)))
+    c0 = rng.uniform(30, 60, n) * np.exp(1j * rng.uniform(0, 2 * math.pi, n))
+    b = snr * sigma * np.r_[1.0, rng.uniform(0.5, 1.0, n - 1)] * np.exp(1j * rng.uniform(0, 2 * math.pi, n))
+    c = c0 - b
+    z_off = c + b * np.exp(lam * (t_off - ts))
+    out = []
+    for tk in t:
+        for j in range(n):
+            if tk < ts:
+                z = c0[j]
+            elif tk < t_off:
+                z = c[j] + b[j] * np.exp(lam * (tk - ts))
+            else:
+                z = c0[j] + (z_off[j] - c0[j]) * math.exp(-q * (tk - t_off))
+            z += sigma / math.sqrt(2) * complex(rng.standard_normal(), rng.standard_normal())
+            out.append(Sample.from_phasor(tk, f"P{j}", z, 3600.0))
+    return out, t_off
+
+
+@pytest.mark.parametrize("kw", [{}, {"growth": 1.0, "direction": -1, "seed": 3},
+                                {"period": 3600.0, "growth": 9.5, "snr": 10.0, "dt": 15.0, "n": 3, "tau_turns": 0.11,
+                                 "turns_after": 0.45, "seed": 5}])
+def test_spiral_end_is_found_soon_after_the_heat_input_stops(kw):
+    """Once the vector returns on a line, the end is found within the quarter-period
+    hysteresis plus a little: the change is dated and a new regime starts there (before,
+    a large spiral absorbed the straight return until it was nearly over, ~0.9 turn)."""
+    samples, t_off = spiral_then_off(**kw)
+    period = kw.get("period", 1200.0)
+    trk, est = run(samples)
+    conf = [a for a in trk.alarms if a.kind == "confirmed"]
+    ends = [a for a in trk.alarms if a.kind == "ended"]
+    assert conf and conf[0].t < t_off
+    assert ends, kinds(trk)
+    assert t_off <= ends[0].t <= t_off + 0.35 * period, (ends[0].t - t_off) / period
+    assert est.state == STEADY and len(conf) == 1  # no new confirmation after the end
+
+
 @pytest.mark.parametrize("kind", ["ramp", "exponential", "steps", "oscillation"])
 def test_motion_along_a_line_is_not_a_spiral(kind):
     rng = np.random.default_rng(13)
