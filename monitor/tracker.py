@@ -93,6 +93,8 @@ class TrackerConfig:
     min_period_s, max_period_s : float
         Range of spiral periods expected (20 min and 5 h). The shortest sets the bin
         width and the largest |omega| searched (twice as fast); the longest the window.
+        A spiral is confirmed only with a period compatible with this range (95 %
+        interval of omega); twice the range may raise a suspicion.
     bin_s : float or None
         Averaging bin, default min_period_s / 120.
     max_window_s : float or None
@@ -1902,8 +1904,12 @@ class SpiralTracker:
                      and turned >= math.pi * min(cfg.min_turn_confirm, 0.125))
         ready = self._noise_ready() and k > 0 and self._reg["moving"] and plausible
         suspect = ready and z_w >= k_s and chi >= self._chi2_thr(cfg.p_suspect, 2 * k)
+        # a confirmed period must be compatible (95 %) with the configured period range
+        sd_w = math.sqrt(max(self._ekf.P[-1, -1], 0.0))
+        in_range = (abs(om) + 1.96 * sd_w >= 2 * math.pi / cfg.max_period_s
+                    and abs(om) - 1.96 * sd_w <= 2 * math.pi / cfg.min_period_s)
         confirm = (suspect and self._reg["adequate"] and z_w >= k_c and chi >= self._chi2_thr(cfg.p_confirm, 2 * k)
-                   and turned >= 2 * math.pi * cfg.min_turn_confirm)
+                   and turned >= 2 * math.pi * cfg.min_turn_confirm and in_range)
         consistent = self._reg.get("prev_sign", 0) == sgn  # same direction at the previous refit
         if self._state == STEADY and suspect:
             self._state, self._suspect_dir = SUSPECTED, sgn

@@ -57,8 +57,9 @@ def test_replay_shipped_recording(tmp_path, name, machine, expected):
         assert res.final is None or res.final.growth != "growing" or res.final.state != "spiral confirmed" \
             or max(abs(res.final.rotating_um)) < 10.0
         return
-    if expected is None:
-        assert not confirmed or res.diagnosis is None or not res.diagnosis.identifiable
+    if expected is None:  # a week without a hot spot: no spiral confirmed, nothing diagnosed
+        assert not confirmed, [str(a) for a in confirmed]
+        assert res.diagnosis is None or not res.diagnosis.identifiable
         return
     kind, mechanism, direction = expected
     assert confirmed and confirmed[0].estimate.direction == direction

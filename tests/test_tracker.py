@@ -550,3 +550,15 @@ def test_config_and_state_errors():
     # thresholds derive from the false-alarm rates
     assert cfg.k_confirm > cfg.k_suspect > 3
     assert cfg.p_confirm == pytest.approx(0.1 * cfg.bin / (365.25 * 86400))
+
+
+def test_period_beyond_the_configured_range_is_not_confirmed():
+    """A clear rotation with a period twice the longest configured one may be suspected but
+    is not confirmed; the same rotation inside the range is."""
+    cfg = dict(min_period_s=600.0, max_period_s=3600.0)
+    slow, _ = spiral(period=7000.0, snr=20.0, turns=0.8, seed=3)
+    trk, est = run(slow, SpiralTracker(TrackerConfig(**cfg)))
+    assert "confirmed" not in kinds(trk) and est.state != CONFIRMED
+    inside, _ = spiral(period=3000.0, snr=20.0, turns=0.8, seed=3)
+    trk, est = run(inside, SpiralTracker(TrackerConfig(**cfg)))
+    assert "confirmed" in kinds(trk)
