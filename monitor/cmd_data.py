@@ -7,13 +7,11 @@ docs/data-contract.md.
 from __future__ import annotations
 
 import dataclasses
-import os
 import sys
-import tempfile
 from pathlib import Path
 
 from monitor.cli import CliError, _float_type, _name_list, add_json_option, command, emit_json, warn
-from monitor.records import TOPIC_VECTORS, Metadata, ProbeInfo
+from monitor.records import TOPIC_VECTORS, Metadata, ProbeInfo, atomic_path
 
 CSV_SUFFIXES = (".csv", ".txt", ".tsv")
 
@@ -117,23 +115,14 @@ def cmd_convert(args) -> int:
     n_samples = len(rec.samples)
     if n_samples == 0:
         warn(f"{inp}: no valid samples on {TOPIC_VECTORS}" if fin == "mcap" else f"{inp}: no valid samples")
-    fd, tmp = tempfile.mkstemp(prefix=out.name + ".", suffix=".tmp", dir=str(out.parent) if str(out.parent) else ".")
-    os.close(fd)
     messages = None
-    try:
+    with atomic_path(out) as tmp:
         if fout == "mcap":
             messages = write_mcap(tmp, rec.samples, events=rec.events, metadata=md, truth=rec.truth,
                                   compression=args.compression)
             rows = None
         else:
             rows = write_csv(tmp, dataclasses.replace(rec, metadata=md), layout=args.layout)
-        os.replace(tmp, out)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
     if fout == "csv" and (rec.events or rec.truth is not None):
         warn(f"{out}: CSV holds samples only; {len(rec.events)} events"
              + (" and the truth table" if rec.truth is not None else "") + " were not written")

@@ -1035,8 +1035,6 @@ def diagnose(
     obs = [obs_all[i] for i in used]
     if not any(o.heat_input for o in obs):
         obs, used = [], ()
-    fam_labels = list(dict.fromkeys(c.family for c in cands))
-    mechs = list(dict.fromkeys(c.mechanism for c in cands))
 
     if not obs:
         turns = [o.turns_observed for o in obs_all if o.heat_input]
@@ -1325,7 +1323,6 @@ def summarize_winner(system, winner: CandidateResult, obs, family: str, *, opera
     seg = min(spir, key=lambda o: abs(o.speed_rpm - operating_speed_rpm))
     fit = next((f for f in winner.segments if abs(f.speed_rpm - seg.speed_rpm) < 1e-9), None)
     if fit is not None:
-        names_all = [h.name for h in system.hotspots]
         try:
             gm = governing_mode(system, operating_speed_rpm * RPM, c.hotspots, fit.shape, c.mechanism)
         except (SolverError, ModelError, np.linalg.LinAlgError):

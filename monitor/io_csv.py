@@ -21,14 +21,12 @@ from __future__ import annotations
 
 import csv
 import math
-import os
 import re
-import tempfile
 from datetime import datetime, timezone
 from pathlib import Path
 
 from monitor.io_mcap import ReadCounter, SampleValidator, _sample_tuples, samples_frame
-from monitor.records import DataError, Metadata, ProbeInfo, Recording
+from monitor.records import DataError, Metadata, ProbeInfo, Recording, atomic_path
 
 __all__ = ["read_csv", "write_csv", "parse_time", "LONG_HEADER"]
 
@@ -382,6 +380,17 @@ def read_csv(path, *, layout: str = "auto", probes=None, speed_rpm: float | None
         last_speed = v
         return v, None
 
+    def row_time(cells, where):
+        """The row's time, or None (rejected and counted) for a wrong field count or a bad time."""
+        if len(cells) != ncols and not (len(cells) > ncols and all(not c.strip() for c in cells[ncols:])):
+            counter.reject("malformed row", f"{where} ({len(cells)} fields, the header has {ncols})")
+            return None
+        t, err = _row_time(cells, tcols, where)
+        if err:
+            counter.reject("malformed row", err)
+            return None
+        return t
+
     def fix_phase(col, v):
         v *= col.scale
         if col.offset_lead:
@@ -395,18 +404,14 @@ def read_csv(path, *, layout: str = "auto", probes=None, speed_rpm: float | None
         qcol = _one(roles, "quality", path, required=False)
         for line, cells in rows:
             where = f"row {line}"
-            if len(cells) != ncols and not (len(cells) > ncols and all(not c.strip() for c in cells[ncols:])):
-                counter.reject("malformed row", f"{where} ({len(cells)} fields, the header has {ncols})")
-                continue
-            t, err = _row_time(cells, tcols, where)
-            if err:
-                counter.reject("malformed row", err)
+            t = row_time(cells, where)
+            if t is None:
                 continue
             probe = cells[pcol.index].strip()
             if not probe:
                 counter.reject("malformed row", f"{where} (no probe)")
                 continue
-            vals = []
+            vals, err = [], None
             for col in (acol, phcol):
                 txt = cells[col.index].strip()
                 v = num(txt) if txt else None
@@ -443,12 +448,8 @@ def read_csv(path, *, layout: str = "auto", probes=None, speed_rpm: float | None
         gq = _one(roles, "quality", path, required=False, what="status")
         for line, cells in rows:
             where = f"row {line}"
-            if len(cells) != ncols and not (len(cells) > ncols and all(not c.strip() for c in cells[ncols:])):
-                counter.reject("malformed row", f"{where} ({len(cells)} fields, the header has {ncols})")
-                continue
-            t, err = _row_time(cells, tcols, where)
-            if err:
-                counter.reject("malformed row", err)
+            t = row_time(cells, where)
+            if t is None:
                 continue
             sp, err = speed_of(cells, where)
             if err:
@@ -528,24 +529,15 @@ def write_csv(path, recording_or_samples, *, layout: str = "long") -> int:
     if layout not in ("long", "wide"):
         raise DataError(f"layout {layout!r}: use 'long' or 'wide'")
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=str(path.parent) or ".")
-    try:
-        with os.fdopen(fd, "w", newline="", encoding="utf-8") as f:
-            w = csv.writer(f, lineterminator="\n")
-            if layout == "long":
-                w.writerow(LONG_HEADER)
-                for t, p, a, ph, sp, q in rows:
-                    w.writerow((_iso_ms(t) if math.isfinite(t) else "", _fmt(t), p, _fmt(a), _fmt(ph), _fmt(sp), q))
-                n = len(rows)
-            else:
-                n = _write_wide(w, rows, order)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+    with atomic_path(path) as tmp, open(tmp, "w", newline="", encoding="utf-8") as f:
+        w = csv.writer(f, lineterminator="\n")
+        if layout == "long":
+            w.writerow(LONG_HEADER)
+            for t, p, a, ph, sp, q in rows:
+                w.writerow((_iso_ms(t) if math.isfinite(t) else "", _fmt(t), p, _fmt(a), _fmt(ph), _fmt(sp), q))
+            n = len(rows)
+        else:
+            n = _write_wide(w, rows, order)
     return n
 
 

@@ -30,7 +30,6 @@ import json
 import math
 import os
 import struct
-import tempfile
 import time
 import zlib
 from collections import deque
@@ -41,7 +40,7 @@ import numpy as np
 import pandas as pd
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
-from mcap.records import Attachment, Channel, Chunk, Footer, Header, Message, Schema
+from mcap.records import Attachment, Channel, Chunk, Header, Message, Schema
 from mcap.records import Metadata as McapMetadataRecord
 from mcap.writer import CompressionType, Writer
 
@@ -62,6 +61,7 @@ from monitor.records import (
     ReadReport,
     Recording,
     Sample,
+    atomic_path,
 )
 
 __all__ = [
@@ -1063,50 +1063,41 @@ def _recover(src, dst) -> tuple[ReadReport, dict]:
     recs = list(scan.records())  # header, schemas, channels, messages ... up to the break
     comp = {"zstd": "zstd", "lz4": "lz4", "": "none", None: "zstd"}.get(scan.compression, "zstd")
     header = next((r for r in recs if isinstance(r, Header)), None)
-    fd, tmp = tempfile.mkstemp(prefix=dst.name + ".", suffix=".tmp", dir=str(dst.parent))
     topics: dict[str, int] = {}
-    try:
-        with os.fdopen(fd, "wb") as f:
-            w = Writer(f, chunk_size=max(scan.max_chunk, 1 << 16) if scan.max_chunk else 1 << 20,
-                       compression=_compression(comp))
-            w.start(profile=header.profile if header else "",
-                    library=f"spiralwatch recover ({header.library if header else 'unknown writer'})")
-            schema_map: dict[int, int] = {}
-            chan_map: dict[int, int] = {}
-            chan_topic: dict[int, str] = {}
-            n = 0
-            for r in recs:
-                if isinstance(r, Schema):
-                    if r.id not in schema_map:
-                        schema_map[r.id] = w.register_schema(name=r.name, encoding=r.encoding, data=r.data)
-                elif isinstance(r, Channel):
-                    if r.id not in chan_map:
-                        sid = schema_map.get(r.schema_id, 0) if r.schema_id else 0
-                        chan_map[r.id] = w.register_channel(topic=r.topic, message_encoding=r.message_encoding,
-                                                            schema_id=sid, metadata=dict(r.metadata))
-                        chan_topic[r.id] = r.topic
-                elif isinstance(r, Message):
-                    if r.channel_id not in chan_map:
-                        counter.reject("malformed message", f"message {n + 1} (channel {r.channel_id} never declared)")
-                        continue
-                    n += 1
-                    w.add_message(channel_id=chan_map[r.channel_id], log_time=r.log_time, data=r.data,
-                                  publish_time=r.publish_time, sequence=r.sequence)
-                    t = chan_topic[r.channel_id]
-                    topics[t] = topics.get(t, 0) + 1
-                elif isinstance(r, McapMetadataRecord):
-                    w.add_metadata(r.name, dict(r.metadata))
-                elif isinstance(r, Attachment):
-                    w.add_attachment(create_time=r.create_time, log_time=r.log_time, name=r.name,
-                                     media_type=r.media_type, data=r.data)
-            w.finish()
-        os.replace(tmp, dst)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+    with atomic_path(dst) as tmp, open(tmp, "wb") as f:
+        w = Writer(f, chunk_size=max(scan.max_chunk, 1 << 16) if scan.max_chunk else 1 << 20,
+                   compression=_compression(comp))
+        w.start(profile=header.profile if header else "",
+                library=f"spiralwatch recover ({header.library if header else 'unknown writer'})")
+        schema_map: dict[int, int] = {}
+        chan_map: dict[int, int] = {}
+        chan_topic: dict[int, str] = {}
+        n = 0
+        for r in recs:
+            if isinstance(r, Schema):
+                if r.id not in schema_map:
+                    schema_map[r.id] = w.register_schema(name=r.name, encoding=r.encoding, data=r.data)
+            elif isinstance(r, Channel):
+                if r.id not in chan_map:
+                    sid = schema_map.get(r.schema_id, 0) if r.schema_id else 0
+                    chan_map[r.id] = w.register_channel(topic=r.topic, message_encoding=r.message_encoding,
+                                                        schema_id=sid, metadata=dict(r.metadata))
+                    chan_topic[r.id] = r.topic
+            elif isinstance(r, Message):
+                if r.channel_id not in chan_map:
+                    counter.reject("malformed message", f"message {n + 1} (channel {r.channel_id} never declared)")
+                    continue
+                n += 1
+                w.add_message(channel_id=chan_map[r.channel_id], log_time=r.log_time, data=r.data,
+                              publish_time=r.publish_time, sequence=r.sequence)
+                t = chan_topic[r.channel_id]
+                topics[t] = topics.get(t, 0) + 1
+            elif isinstance(r, McapMetadataRecord):
+                w.add_metadata(r.name, dict(r.metadata))
+            elif isinstance(r, Attachment):
+                w.add_attachment(create_time=r.create_time, log_time=r.log_time, name=r.name,
+                                 media_type=r.media_type, data=r.data)
+        w.finish()
     counter.accepted = n
     counter.truncated = scan.truncated
     counter.lost = scan.lost_text()

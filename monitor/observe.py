@@ -130,33 +130,28 @@ def _profile_end(ts, Zs, whole, n_cand=10):
     span = float(ts[-1] - ts[0])
     rss_whole = whole.chi2_red * whole.n_samples
     best = None
-    for t_e in np.linspace(ts[0] + 0.3 * span, ts[-1] - max(600.0, 0.1 * span), n_cand):
+
+    def consider(t_e):
+        nonlocal best
         a_sel, b_sel = ts <= t_e, ts >= t_e
         if a_sel.sum() < 20 or b_sel.sum() < 20:
-            continue
+            return
         try:
             a = _fit(ts[a_sel], Zs[a_sel], "auto")
             b = _fit(ts[b_sel], Zs[b_sel], None)
         except (SpiralwatchError, ValueError, np.linalg.LinAlgError):
-            continue
+            return
         rss = a.chi2_red * a.n_samples + b.chi2_red * b.n_samples
         if best is None or rss < best[0]:
             best = (rss, a, b, float(t_e))
+
+    for t_e in np.linspace(ts[0] + 0.3 * span, ts[-1] - max(600.0, 0.1 * span), n_cand):
+        consider(t_e)
     if best is None or best[0] > 0.5 * rss_whole:
         return None
     step = (0.7 * span - max(600.0, 0.1 * span)) / max(n_cand - 1, 1)
     for t_e in np.linspace(best[3] - step, best[3] + step, 9):  # refine the end time
-        a_sel, b_sel = ts <= t_e, ts >= t_e
-        if a_sel.sum() < 20 or b_sel.sum() < 20:
-            continue
-        try:
-            a = _fit(ts[a_sel], Zs[a_sel], "auto")
-            b = _fit(ts[b_sel], Zs[b_sel], None)
-        except (SpiralwatchError, ValueError, np.linalg.LinAlgError):
-            continue
-        rss = a.chi2_red * a.n_samples + b.chi2_red * b.n_samples
-        if rss < best[0]:
-            best = (rss, a, b, float(t_e))
+        consider(t_e)
     return best[1], best[2], best[3]
 
 

@@ -13,13 +13,35 @@ table form is a pandas DataFrame with the columns of :data:`SAMPLE_COLUMNS`.
 
 from __future__ import annotations
 
+import os
+import tempfile
+from contextlib import contextmanager
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
 from model.errors import SpiralwatchError
 
 SCHEMA_VERSION = 1
+
+
+@contextmanager
+def atomic_path(dst):
+    """A temporary path next to ``dst`` to write; renamed onto ``dst`` when the block
+    ends normally, deleted when it raises (a reader never sees a half-written file)."""
+    dst = Path(dst)
+    fd, tmp = tempfile.mkstemp(prefix=dst.name + ".", suffix=".tmp", dir=str(dst.parent))
+    os.close(fd)
+    try:
+        yield tmp
+        os.replace(tmp, dst)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
 
 #: MCAP topics of a spiralwatch recording (docs/data-contract.md)
 TOPIC_VECTORS = "/vibration/1x"

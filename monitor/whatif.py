@@ -47,7 +47,7 @@ import copy
 import math
 import tempfile
 import tomllib
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -360,7 +360,6 @@ def apply_modification(spec, mod: Modification):
                                "(or give the machine as a native machine file) - span change not applied")
             rotor = model.load_rotor(path)
         else:
-            text = path.read_text()
             cur = path
             with tempfile.TemporaryDirectory() as d:
                 for sp_ in mod.span:
@@ -372,7 +371,6 @@ def apply_modification(spec, mod: Modification):
                     rotor = model.load_rotor(cur)
                 except MachineFileError as err:
                     raise WhatIfError(f"[span]: the modified machine is invalid: {err}") from err
-            del text
     else:
         rotor = model.load_rotor(path)
     tags = {b.tag: i for i, b in enumerate(rotor.bearings)}
