@@ -42,7 +42,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from monitor.health import http_get, metric_value, parse_metrics  # noqa: E402
+from monitor.apps.daemon.health import http_get, metric_value, parse_metrics  # noqa: E402
 
 CODE = ("from monitor import cmd_daemon\nfrom monitor.cli import main\n"
         "raise SystemExit(main(['daemon', '--config', {cfg!r}, '--log-level', 'warning']))")

@@ -50,8 +50,8 @@ import numpy as np  # noqa: E402
 
 import model  # noqa: E402
 from model.thermal import shared_heat_ratio, thermal_modes, loop_gains  # noqa: E402
-from monitor.crb import crb  # noqa: E402
-from monitor.diagnosis import NONE, SegmentObservation, diagnose, hotspot_families  # noqa: E402
+from monitor.tracking.crb import crb  # noqa: E402
+from monitor.diagnosis.diagnosis import NONE, SegmentObservation, diagnose, hotspot_families  # noqa: E402
 
 RPM = math.pi / 30
 MECHS = ("displacement", "velocity", "acceleration")
@@ -127,7 +127,7 @@ def _threshold_scale(system, W, mech, names):
         G = g[names[0]]
     else:  # group: the quasi-static mode with the largest Re G
         from model.thermal import ReducedProblem
-        from monitor.diagnosis import _quasi_static_gains
+        from monitor.diagnosis.diagnosis import _quasi_static_gains
 
         E0 = ReducedProblem(system, W, names).E(1j * W, derivative=False)[0]
         Gs, _ = _quasi_static_gains(E0, W, model.MECHANISMS[mech])

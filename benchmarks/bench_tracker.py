@@ -23,7 +23,7 @@
      infinitely late);
    - after one full turn, RMS over cases of (estimate - truth) / CRB for omega and alpha
      <= 1.5 (CRB: full Fisher information of c, b, alpha, omega with c unknown, for the
-     same sample times from the onset to one turn after, :func:`monitor.crb.crb`);
+     same sample times from the onset to one turn after, :func:`monitor.tracking.crb.crb`);
    - no ``spiral confirmed`` in the no-spiral data (nor before the onset of a spiral case);
    - replay throughput >= 20,000 vectors/s per core (the tracker's loop only, CPU time);
    - (no target) the end of a spiral: latency from the heat input stopping (the vector then
@@ -50,10 +50,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
-from monitor.batch import fit_spiral  # noqa: E402
-from monitor.crb import crb  # noqa: E402
-from monitor.records import Event, Sample  # noqa: E402
-from monitor.tracker import SpiralTracker, TrackerConfig  # noqa: E402
+from monitor.tracking.batch import fit_spiral  # noqa: E402
+from monitor.tracking.crb import crb  # noqa: E402
+from monitor.io.records import Event, Sample  # noqa: E402
+from monitor.tracking.tracker import SpiralTracker, TrackerConfig  # noqa: E402
 
 T0 = 1.7e9  # epoch of the synthetic recordings, s
 SPEED = 3600.0

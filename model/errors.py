@@ -1,26 +1,10 @@
-"""One exception hierarchy for spiralwatch.
+"""The model's exceptions: the shared hierarchy of :mod:`spiralwatch_errors`.
 
-Every error a user can cause derives from :class:`SpiralwatchError` and from the
-builtin it means, so callers may catch either. Messages name the value, the bound
-and where it came from, e.g.::
-
-    bearing 'NDE': kxx=-2e8 N/m must be >= 0 (machines/tg450.toml, [[bearing]] #2)
+Kept as the model's import path (``from model.errors import ModelError``); the classes
+live one level down so that ``monitor.tracking`` can raise them without importing the
+model.
 """
 
-from __future__ import annotations
+from spiralwatch_errors import MachineFileError, ModelError, SolverError, SpiralwatchError
 
-
-class SpiralwatchError(Exception):
-    """Base class of every error spiralwatch raises on purpose."""
-
-
-class MachineFileError(SpiralwatchError, ValueError):
-    """A machine description (machine TOML, ROSS TOML, matrix file) is invalid."""
-
-
-class ModelError(SpiralwatchError, ValueError):
-    """A model or analysis was asked for something it cannot do (bad speed, unknown hot spot)."""
-
-
-class SolverError(SpiralwatchError, RuntimeError):
-    """A numerical solver did not converge or found an inconsistent result."""
+__all__ = ["MachineFileError", "ModelError", "SolverError", "SpiralwatchError"]

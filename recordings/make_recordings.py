@@ -9,8 +9,8 @@ Run from the repository root::
 Each recording NAME is simulated from ``NAME.toml`` (the same as ``spiralwatch simulate
 NAME.toml -o NAME.mcap``) and written as zstd-compressed MCAP; those listed in ``CSV``
 are also written as CSV (long layout). The check reads every file back with
-``monitor.io_mcap.read_mcap`` and fits z(t) = c + b exp((alpha + i omega) t) to the
-noisy samples of one probe over the window of interest (``monitor.simulate.fit_spiral``),
+``monitor.io.mcapfile.read_mcap`` and fits z(t) = c + b exp((alpha + i omega) t) to the
+noisy samples of one probe over the window of interest (``monitor.apps.simulate.fit_spiral``),
 next to the ground truth the file carries (the model's thermal eigenvalue).
 """
 
@@ -27,8 +27,8 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
-from monitor.io_mcap import read_mcap, write_mcap  # noqa: E402
-from monitor.simulate import fit_spiral, load_scenario, phasors, simulate  # noqa: E402
+from monitor.io.mcapfile import read_mcap, write_mcap  # noqa: E402
+from monitor.apps.simulate import fit_spiral, load_scenario, phasors, simulate  # noqa: E402
 
 #: recording -> list of (probe, window start h, window end h after the start, what is fitted)
 CHECKS = {
@@ -56,7 +56,7 @@ def make(name: str, here: Path = HERE) -> Path:
     out = here / f"{name}.mcap"
     write_mcap(out, rec.samples, events=rec.events, metadata=rec.metadata, truth=rec.truth, compression="zstd")
     if name in CSV:
-        from monitor.io_csv import write_csv
+        from monitor.io.csvfile import write_csv
 
         csv = here / f"{name}.csv"
         write_csv(csv, rec, layout="long")

@@ -25,10 +25,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from monitor import daemon as dm
-from monitor.health import http_get, metric_value, parse_metrics
-from monitor.io_mcap import McapSink, read_mcap
-from monitor.records import Metadata, Sample
+from monitor.apps.daemon import core as dm
+from monitor.apps.daemon import adapter as dadapter
+from monitor.apps.daemon import checkpoint as dcheckpoint
+from monitor.apps.daemon import config as dconfig
+from monitor.apps.daemon import errors as derrors
+from monitor.apps.daemon import ratelimit as dratelimit
+from monitor.apps.daemon.health import http_get, metric_value, parse_metrics
+from monitor.io.mcapfile import McapSink, read_mcap
+from monitor.io.records import Metadata, Sample
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs" / "daemon.md"
@@ -122,7 +127,7 @@ def _key(s):
 def _recorded(rec_dir: Path, machine: str):
     """Samples of all the machine's MCAP files in file order, and the read reports."""
     out, reports = [], []
-    d = rec_dir / dm.safe_name(machine)
+    d = rec_dir / dconfig.safe_name(machine)
     files = sorted(d.glob("*.mcap"), key=lambda p: int(re.search(r"_(\d{6})\.mcap$", p.name).group(1)))
     for f in files:
         r = read_mcap(f)
@@ -167,7 +172,7 @@ def _no_daemon_left_behind():
 class DaemonProcess:
     """``spiralwatch daemon --config`` in a subprocess (the real entry point)."""
 
-    CODE = ("from monitor import cmd_daemon\nfrom monitor.cli import main\n"
+    CODE = ("import monitor.cli.daemon\nfrom monitor.cli import main\n"
             "raise SystemExit(main(['daemon', '--config', {cfg!r}]))")
 
     def __init__(self, cfg: Path, state: Path, log: Path):
@@ -183,7 +188,7 @@ class DaemonProcess:
         if self.proc.poll() is not None:
             raise AssertionError(f"daemon exited with {self.proc.returncode}:\n{self.log_path.read_text()[-3000:]}")
         try:
-            info = json.loads((self.state / dm.RUNTIME_NAME).read_text())
+            info = json.loads((self.state / dcheckpoint.RUNTIME_NAME).read_text())
         except (OSError, ValueError):
             return None
         return info if info.get("pid") == self.proc.pid else None
@@ -270,7 +275,7 @@ def test_docs_example_config_is_complete_and_valid(tmp_path):
     import tomllib
 
     data = tomllib.loads(_docs_example())
-    cfg = dm.parse_config(data, base=tmp_path, source="docs/daemon.md")
+    cfg = dconfig.parse_config(data, base=tmp_path, source="docs/daemon.md")
     assert [m.name for m in cfg.machines] == ["TG1", "BFP-2"]
     assert cfg.machine("TG1").probes == ("DE X", "DE Y", "NDE X", "NDE Y")
     assert cfg.machine("TG1").probe_info[0].z_m == pytest.approx(0.3)  # geometry from the machine file
@@ -279,12 +284,12 @@ def test_docs_example_config_is_complete_and_valid(tmp_path):
     assert cfg.tail[0].format == "csv" and cfg.tail[0].path == tmp_path / "incoming/bfp2.csv"
     assert cfg.checkpoint_dir == tmp_path / "state" and cfg.mcap.dir == tmp_path / "recordings"
     # every table and key the parser knows is shown in the example (the docs are complete)
-    for f in dm.Limits.__dataclass_fields__:
+    for f in dconfig.Limits.__dataclass_fields__:
         assert f in data["limits"], f"[limits] {f} missing from the docs example"
     assert set(data["daemon"]) == {"checkpoint_dir", "checkpoint_interval_s", "flush_interval_s", "replay_on_start",
                                    "log_level"}
-    assert set(data["sinks"]["mcap"]) == set(dm.McapConfig.__dataclass_fields__)
-    assert set(data["sources"]["opcua"][0]) - {"probe"} == set(dm.OpcuaConfig.__dataclass_fields__) - {"probes"}
+    assert set(data["sinks"]["mcap"]) == set(dconfig.McapConfig.__dataclass_fields__)
+    assert set(data["sources"]["opcua"][0]) - {"probe"} == set(dconfig.OpcuaConfig.__dataclass_fields__) - {"probes"}
 
 
 @pytest.mark.parametrize("patch, match", [
@@ -296,16 +301,16 @@ def test_docs_example_config_is_complete_and_valid(tmp_path):
     (("[sources.tcp]\nport = 0", ""), r"no source"),
     (("[sources.tcp]", '[[machine]]\nname = "TG/1"\nprobes = ["X"]\n[[machine]]\nname = "TG 1"\nprobes = ["X"]\n'
       "[sources.tcp]"), r"machines 'TG/1' and 'TG 1' would share the recording directory 'TG_1'"),
-    (None, r"\[machine.tracker\]: tracker options rejected by monitor.tracker:SpiralTracker: .*bogus"),
+    (None, r"\[machine.tracker\]: tracker options rejected by monitor.tracking.tracker:SpiralTracker: .*bogus"),
 ])
 def test_config_errors_name_file_table_and_key(tmp_path, patch, match):
     text = _base(machine_extra="[machine.tracker]\nbogus = 1") if patch is None else _base().replace(*patch)
-    with pytest.raises(dm.DaemonConfigError, match=match):
-        dm.load_config(_toml(tmp_path, text))
+    with pytest.raises(derrors.DaemonConfigError, match=match):
+        dconfig.load_config(_toml(tmp_path, text))
 
 
 def test_check_command_through_the_cli(tmp_path, capsys):
-    from monitor import cmd_daemon  # noqa: F401 - registers the command
+    import monitor.cli.daemon  # noqa: F401 - registers the command
     from monitor.cli import main
 
     cfg = _toml(tmp_path, _base())
@@ -322,14 +327,14 @@ def test_check_command_through_the_cli(tmp_path, capsys):
 
 
 def test_token_bucket_and_rate_limited_reject_log(caplog):
-    b = dm.TokenBucket(10.0, 5, now=0.0)
+    b = dratelimit.TokenBucket(10.0, 5, now=0.0)
     assert sum(b.take(0.0) for _ in range(20)) == 5  # the burst
     assert sum(b.take(1.0) for _ in range(20)) == 5  # 10/s refills up to the burst only
-    assert all(dm.TokenBucket(0, 1, 0.0).take(0.0) for _ in range(100))  # 0 = unlimited
+    assert all(dratelimit.TokenBucket(0, 1, 0.0).take(0.0) for _ in range(100))  # 0 = unlimited
     import logging
 
     logger = logging.getLogger("test.rejects")
-    rl = dm.RejectLog(logger, interval_s=10.0, burst=3)
+    rl = dratelimit.RejectLog(logger, interval_s=10.0, burst=3)
     with caplog.at_level(logging.WARNING, logger="test.rejects"):
         for i in range(50):
             rl("nan", "tcp", f"#{i}", now=1.0)
@@ -339,7 +344,7 @@ def test_token_bucket_and_rate_limited_reject_log(caplog):
 
 
 def test_opcua_pairing_rule():
-    from monitor.sources import _Pairer
+    from monitor.apps.daemon.sources import _Pairer
 
     p = _Pairer("M", "X", tolerance=0.0, timeout=5.0)
     assert p.add("amplitude", 100.0, 10.0, "good", now=0.0, speed=None) == []
@@ -360,10 +365,10 @@ def test_opcua_pairing_rule():
 
 
 def test_tracker_adapter_with_fake_and_real_tracker():
-    from monitor.tracker import SpiralTracker
+    from monitor.tracking.tracker import SpiralTracker
 
-    fake = dm.TrackerAdapter.create(FAKE, {"threshold_deg": 10.0})
-    real = dm.TrackerAdapter.create(dm.DEFAULT_TRACKER, {"noise_um": 0.2}, ("X",))
+    fake = dadapter.TrackerAdapter.create(FAKE, {"threshold_deg": 10.0})
+    real = dadapter.TrackerAdapter.create(dadapter.DEFAULT_TRACKER, {"noise_um": 0.2}, ("X",))
     assert isinstance(real.tracker, SpiralTracker) and real.tracker.config.probes == ("X",)
     states, alarms = [], []
     for k in range(300):
@@ -375,8 +380,8 @@ def test_tracker_adapter_with_fake_and_real_tracker():
         states.append(u.state)
         alarms += [a["kind"] for a in u.alarms]
         if k == 150:  # round trip in the middle of the spiral: identical futures
-            real = dm.TrackerAdapter.from_dict(json.loads(json.dumps(real.to_dict())))
-            fake = dm.TrackerAdapter.from_dict(json.loads(json.dumps(fake.to_dict())))
+            real = dadapter.TrackerAdapter.from_dict(json.loads(json.dumps(real.to_dict())))
+            fake = dadapter.TrackerAdapter.from_dict(json.loads(json.dumps(fake.to_dict())))
     assert states[-1] == "spiral confirmed" and "confirmed" in alarms
     assert fake.tracker.state == "spiral confirmed"
 
@@ -385,7 +390,7 @@ def _daemon_for_process(tmp_path, **limits):
     lim = "\n".join(f"{k} = {v}" for k, v in limits.items())
     text = _base().replace("[limits]", "[limits]\n" + lim).replace('machine_file = "demo_sr"\n', "") \
         .replace('probes = ["DE X", "DE Y"]', f'probes = ["DE X", "DE Y"]\ntracker_class = "{FAKE}"')
-    d = dm.Daemon(dm.load_config(_toml(tmp_path, text)))
+    d = dm.Daemon(dconfig.load_config(_toml(tmp_path, text)))
     d._restore(None)
     return d
 
@@ -434,7 +439,7 @@ def test_every_reject_reason_is_counted(tmp_path):
 
 def test_machine_flood_limit(tmp_path):
     d = _daemon_for_process(tmp_path)
-    d.machines["TG1"].bucket = dm.TokenBucket(10, 20, now=0.0)
+    d.machines["TG1"].bucket = dratelimit.TokenBucket(10, 20, now=0.0)
     t = time.time() - 1000.0
     ok = [d.process({"machine": "TG1", "t": t + i, "probe": "DE X", "amplitude_um_pp": 1.0, "phase_lag_deg": 1.0,
                      "speed_rpm": 1.0}, "test", recv=0.0) for i in range(100)]
@@ -442,7 +447,7 @@ def test_machine_flood_limit(tmp_path):
 
 
 def test_metrics_text_format_and_http_routes():
-    from monitor.health import HttpServer, Metrics
+    from monitor.apps.daemon.health import HttpServer, Metrics
 
     m = Metrics()
     c = m.counter("x_total", "things", ("reason",))
@@ -476,8 +481,8 @@ def test_metrics_text_format_and_http_routes():
 
 def test_atomic_json_write_leaves_old_or_new(tmp_path):
     p = tmp_path / "c.json"
-    dm.write_json_atomic(p, {"a": 1})
-    dm.write_json_atomic(p, {"a": 2})
+    dcheckpoint.write_json_atomic(p, {"a": 1})
+    dcheckpoint.write_json_atomic(p, {"a": 2})
     assert json.loads(p.read_text()) == {"a": 2}
     assert [x.name for x in tmp_path.iterdir()] == ["c.json"]  # no temporary left
 
@@ -485,7 +490,7 @@ def test_atomic_json_write_leaves_old_or_new(tmp_path):
 # =========================================================================== in-process daemon
 
 
-def _inproc_config(tmp_path, body: str) -> dm.DaemonConfig:
+def _inproc_config(tmp_path, body: str) -> dconfig.DaemonConfig:
     text = f"""
 [daemon]
 checkpoint_dir = "state"
@@ -496,7 +501,7 @@ machine_rate = 0
 connection_rate = 0
 {body}
 """
-    return dm.load_config(_toml(tmp_path, text))
+    return dconfig.load_config(_toml(tmp_path, text))
 
 
 async def _until(fn, timeout=10.0, what="condition"):
@@ -569,7 +574,7 @@ dir = "rec"
         return d
 
     d1 = asyncio.run(first_run())
-    ck = dm.read_checkpoint(tmp_path / "state")
+    ck = dcheckpoint.read_checkpoint(tmp_path / "state")
     assert ck["clean"] and ck["sources"][f"tail:{csv_path}"]["offset"] == csv_path.stat().st_size
 
     async def second_run():
@@ -727,9 +732,9 @@ def test_tcp_end_to_end_mcap_metrics_and_clean_stop(tmp_path):
     assert [e.kind for e in rec.events] == ["brushes_in"]
     alarms = [json.loads(x) for x in (tmp_path / "alarms.jsonl").read_text().splitlines()]
     assert [a["kind"] for a in alarms][:2] == ["suspected", "confirmed"] and alarms[0]["machine"] == "TG1"
-    ck = dm.read_checkpoint(tmp_path / "state")
+    ck = dcheckpoint.read_checkpoint(tmp_path / "state")
     assert ck["clean"] and ck["machines"]["TG1"]["state"] == "spiral confirmed"
-    assert not (tmp_path / "state" / dm.RUNTIME_NAME).exists()
+    assert not (tmp_path / "state" / dcheckpoint.RUNTIME_NAME).exists()
 
 
 def _stateful_junk(valid_lines):
@@ -825,7 +830,7 @@ tracker_class = "test_daemon:FakeTracker"
 
 
 def test_sigkill_loses_at_most_the_last_flush_and_restart_resumes_the_tracker(tmp_path):
-    from monitor.tracker import SpiralTracker
+    from monitor.tracking.tracker import SpiralTracker
 
     cfg = _toml(tmp_path, _base(flush=0.2, ckpt=0.5, machine_extra="[machine.tracker]\nnoise_um = 0.2"))
     state = tmp_path / "state"
@@ -858,7 +863,7 @@ def test_sigkill_loses_at_most_the_last_flush_and_restart_resumes_the_tracker(tm
     stop.set()
     th.join(5)
     assert durable > 500, "the stream did not get going"
-    ck1 = dm.read_checkpoint(state)
+    ck1 = dcheckpoint.read_checkpoint(state)
     assert ck1 is not None and not ck1["clean"]
     got, reports = _recorded(tmp_path / "rec", "TG1")  # read_mcap salvages the footerless file
     assert reports[-1][1].truncated and "without the summary" in reports[-1][1].lost
@@ -890,7 +895,7 @@ def test_sigkill_loses_at_most_the_last_flush_and_restart_resumes_the_tracker(tm
     for s in new_samples:
         tr.update(s)
         tr.pop_alarms()
-    ck2 = dm.read_checkpoint(state)
+    ck2 = dcheckpoint.read_checkpoint(state)
     assert ck2["clean"]
     restored = json.dumps(ck2["machines"]["TG1"]["tracker"]["state"], sort_keys=True)
     expected = json.dumps(json.loads(json.dumps(tr.to_dict())), sort_keys=True)

@@ -13,7 +13,7 @@ import pytest
 
 import model
 from model.thermal import shared_heat_ratio, thermal_modes
-from monitor.diagnosis import (
+from monitor.diagnosis.diagnosis import (
     NONE,
     DiagnosisError,
     SegmentObservation,
@@ -178,7 +178,7 @@ def test_benchmark_smoke():
 
 
 def test_whatif_heat_and_bearings(demo):
-    from monitor.whatif import WhatIfError, parse_modification, what_if
+    from monitor.diagnosis.whatif import WhatIfError, parse_modification, what_if
 
     q, p = 1e-3, 12.0 * 1e-3 / demo.rated_speed**2
     mod = parse_modification({"heat": {"ratio_factor": 0.5}, "analysis": {"speeds_rpm": [1000, 5000, 9]}})
@@ -198,7 +198,7 @@ def test_whatif_heat_and_bearings(demo):
 
 
 def test_whatif_span(demo):
-    from monitor.whatif import apply_modification, parse_modification
+    from monitor.diagnosis.whatif import apply_modification, parse_modification
 
     mod = parse_modification({"span": {"bearing": "END", "shift_m": 0.5}})
     new, notes, unavailable = apply_modification("demo_sr", mod)
@@ -213,7 +213,7 @@ def test_whatif_span(demo):
 def test_dump_toml_round_trip(tmp_path):
     import tomllib
 
-    from monitor.whatif import dump_toml
+    from monitor.diagnosis.whatif import dump_toml
 
     src = model.MACHINES_DIR / "demo_sr.toml"
     text = dump_toml(tomllib.loads(src.read_text()))
@@ -228,8 +228,8 @@ def test_dump_toml_round_trip(tmp_path):
 
 
 def test_segmentation_helpers():
-    from monitor.observe import heat_state, pieces, steady_segments
-    from monitor.records import Event
+    from monitor.diagnosis.observe import heat_state, pieces, steady_segments
+    from monitor.io.records import Event
 
     t = np.arange(0.0, 4 * 3600, 60.0)
     sp = np.where(t < 7200, 3200.0, 3600.0) + np.random.default_rng(0).normal(0, 1, t.size)

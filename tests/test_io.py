@@ -13,18 +13,10 @@ import pytest
 from mcap.reader import NonSeekingReader, make_reader
 
 from monitor import cli
-from monitor.io_csv import read_csv, write_csv
-from monitor.io_mcap import (
-    BUILTIN_SCHEMAS,
-    McapSink,
-    ReadCounter,
-    iter_messages,
-    iter_samples,
-    read_mcap,
-    recover_mcap,
-    write_mcap,
-)
-from monitor.records import (
+from monitor.io.csvfile import read_csv, write_csv
+from monitor.io.mcapfile import BUILTIN_SCHEMAS, McapSink, ReadCounter, iter_messages, iter_samples, read_mcap, write_mcap
+from monitor.io.recover import recover_mcap
+from monitor.io.records import (
     SAMPLE_COLUMNS,
     TOPIC_EVENTS,
     TOPIC_METADATA,

@@ -12,7 +12,8 @@ os.environ.setdefault("CI", "true")  # rerun: no banner, no analytics files
 from mcap.reader import make_reader  # noqa: E402
 
 from monitor import cli  # noqa: E402
-from monitor.replay import SCHEMAS, replay  # noqa: E402
+from monitor.apps.replay import replay
+from monitor.sinks.topics import SCHEMAS  # noqa: E402
 
 ROOT = Path(__file__).parents[1]
 REC = ROOT / "recordings"
@@ -88,7 +89,7 @@ def test_replay_cli_errors(tmp_path, capsys):
 
 def test_modification_makes_the_spiral_small():
     """The paper's fix: the same test on tg450-modified moves the 1x vector far less."""
-    from monitor.io_csv import read_any
+    from monitor.io.csvfile import read_any
 
     import numpy as np
 

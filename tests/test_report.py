@@ -23,7 +23,8 @@ import numpy as np
 import pytest
 
 import model
-from monitor import cli, report
+from monitor import cli
+from monitor.apps.report import report
 
 ROOT = Path(__file__).resolve().parents[1]
 RECORDINGS = ROOT / "recordings"
@@ -75,7 +76,7 @@ def built(tmp_path_factory):
             continue
         mods = (d / "stiffer.toml", d / "half.toml") if case == "displacement" else ()
         argv = _cli_args(case, d / f"{case}.html", mods)
-        code = ("import sys, monitor.cmd_report; from monitor import cli; "
+        code = ("import sys, monitor.cli.report; from monitor import cli; "
                 f"sys.exit(cli.main({argv!r}))")
         procs[case] = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, env=env, stdout=subprocess.PIPE,
                                        stderr=subprocess.PIPE, text=True)
@@ -233,7 +234,7 @@ def test_report_prints_to_pdf(built, tmp_path):
 
 
 def run(capsys, *argv):
-    import monitor.cmd_report  # noqa: F401  (registers the command)
+    import monitor.cli.report  # noqa: F401  (registers the command)
 
     code = cli.main(list(argv))
     out, err = capsys.readouterr()

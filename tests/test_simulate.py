@@ -28,7 +28,7 @@ from model.response import (
 )
 from model.thermal import augmented_matrices, shared_heat_ratio, thermal_modes
 from monitor import cli
-from monitor.simulate import ScenarioError, _advance_linear, fit_spiral, parse_scenario, phasors, simulate
+from monitor.apps.simulate import ScenarioError, _advance_linear, fit_spiral, parse_scenario, phasors, simulate
 
 RPM = math.pi / 30
 
@@ -505,7 +505,7 @@ def test_unbalance_target_by_hotspot_orbit_and_h_eff_truth(demo):
 
 
 def test_q_period_s_chooses_q_for_the_period(demo):
-    from monitor.simulate import resolve_q
+    from monitor.apps.simulate import resolve_q
 
     d = scenario()
     hs = d["hotspot"][0]
@@ -597,7 +597,7 @@ def _write(tmp_path, d):
 
 
 def test_cli_simulate_json_and_read_back(tmp_path, capsys):
-    read_mcap = pytest.importorskip("monitor.io_mcap").read_mcap
+    read_mcap = pytest.importorskip("monitor.io.mcapfile").read_mcap
     p = _write(tmp_path, scenario(noise=True, storage=True))
     out = tmp_path / "o.mcap"
     code = cli.main(["simulate", str(p), "-o", str(out), "--json"])
@@ -635,14 +635,14 @@ RECORDINGS = Path(__file__).resolve().parents[1] / "recordings"
 
 @pytest.mark.parametrize("name", sorted(p.stem for p in RECORDINGS.glob("*.toml")))
 def test_shipped_scenarios_parse_and_recordings_read_back(name):
-    from monitor.simulate import load_scenario
+    from monitor.apps.simulate import load_scenario
 
     sc = load_scenario(RECORDINGS / f"{name}.toml")
     assert sc.name == name
     mcap = RECORDINGS / f"{name}.mcap"
     assert mcap.exists(), f"regenerate with: python recordings/make_recordings.py {name}"
     assert mcap.stat().st_size < 5_000_000
-    read_mcap = pytest.importorskip("monitor.io_mcap").read_mcap
+    read_mcap = pytest.importorskip("monitor.io.mcapfile").read_mcap
     rec = read_mcap(mcap)
     assert rec.report.n_rejected == 0 and not rec.report.truncated
     assert rec.metadata.extra["scenario"] == name and rec.truth is not None

@@ -14,11 +14,10 @@ import numpy as np
 import pytest
 from scipy.optimize import least_squares
 
-from monitor.batch import dphi, fit_spiral, noise_sigma, phi
-from monitor.crb import crb, crb_known_centre, fisher_information
-from monitor.records import Event, Sample
-from monitor.tracker import (CONFIRMED, STEADY, SUSPECTED, SpiralTracker, TrackerConfig, TrackerError, transition,
-                             transition_jacobian)
+from monitor.tracking.batch import dphi, fit_spiral, noise_sigma, phi
+from monitor.tracking.crb import crb, crb_known_centre, fisher_information
+from monitor.io.records import Event, Sample
+from monitor.tracking.tracker import CONFIRMED, STEADY, SUSPECTED, SpiralTracker, TrackerConfig, TrackerError, transition, transition_jacobian
 
 T0 = 1.7e9
 

@@ -1,0 +1,447 @@
+"""The daemon's configuration (TOML): dataclasses, validation with messages naming the key and the file, and loading (docs/daemon.md)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import re
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from monitor.apps.daemon.adapter import DEFAULT_TRACKER, TrackerAdapter
+from monitor.apps.daemon.errors import DaemonConfigError
+from monitor.io.records import ProbeInfo
+from spiralwatch_errors import SpiralwatchError
+
+_REQUIRED = object()
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Input validation bounds and rate limits (``[limits]``)."""
+
+    max_amplitude_um_pp: float = 10000.0
+    max_speed_rpm: float = 100000.0
+    max_future_s: float = 300.0
+    min_time_s: float = 946684800.0  # 2000-01-01: older sample times are "time out of range"
+    max_line_bytes: int = 4096
+    max_connections: int = 64
+    connection_rate: float = 5000.0  # lines/s per TCP connection (0: unlimited)
+    connection_burst: float = 20000.0
+    machine_rate: float = 1000.0  # samples+events/s per machine (0: unlimited)
+    machine_burst: float = 5000.0
+    queue_batches: int = 1024
+    reject_log_interval_s: float = 10.0
+    reject_log_burst: int = 5
+
+
+@dataclass(frozen=True)
+class MachineConfig:
+    """One ``[[machine]]``: name, machine file, the probes accepted, tracker options."""
+
+    name: str
+    machine_file: str | None
+    probes: tuple
+    probe_info: tuple  # ProbeInfo of the probes (machine-file geometry when known)
+    tracker: dict
+    tracker_class: str = DEFAULT_TRACKER
+
+
+@dataclass(frozen=True)
+class TcpConfig:
+    host: str = "127.0.0.1"
+    port: int = 7878
+
+
+@dataclass(frozen=True)
+class OpcuaProbe:
+    machine: str
+    probe: str
+    amplitude: str
+    phase: str
+    speed: str | None = None
+    speed_rpm: float | None = None  # fixed speed when there is no speed node
+
+
+@dataclass(frozen=True)
+class OpcuaConfig:
+    url: str
+    probes: tuple  # of OpcuaProbe
+    publishing_interval_ms: float = 100.0
+    pair_tolerance_s: float = 0.0
+    pair_timeout_s: float = 10.0
+    reconnect_s: float = 5.0
+    timeout_s: float = 4.0
+    queue_size: int = 100  # monitored-item queue: updates kept between two publishes
+
+
+@dataclass(frozen=True)
+class TailConfig:
+    path: Path
+    machine: str
+    format: str = "auto"  # "csv" or "mcap" (auto: by extension)
+    poll_interval_s: float = 0.5
+    start: str = "beginning"  # or "end"
+    speed_rpm: float | None = None  # CSV without a speed column
+    max_read_bytes: int = 4 << 20
+
+
+@dataclass(frozen=True)
+class McapConfig:
+    dir: Path
+    compression: str = "zstd"
+    chunk_size: int = 256 << 10
+    roll_size_mb: float = 64.0
+    roll_interval_s: float = 3600.0
+    fsync: bool = False
+    recover_on_start: bool = True
+
+
+@dataclass(frozen=True)
+class RerunConfig:
+    url: str
+    application_id: str = "spiralwatch"
+    interval_s: float = 0.5
+
+
+@dataclass(frozen=True)
+class HttpConfig:
+    host: str = "127.0.0.1"
+    port: int = 9108
+
+
+@dataclass(frozen=True)
+class DaemonConfig:
+    """The whole daemon configuration (:func:`load_config`)."""
+
+    source: str
+    machines: tuple
+    checkpoint_dir: Path
+    checkpoint_interval_s: float = 30.0
+    flush_interval_s: float = 1.0
+    replay_on_start: bool = True
+    log_level: str = "info"
+    limits: Limits = field(default_factory=Limits)
+    tcp: TcpConfig | None = None
+    opcua: tuple = ()
+    tail: tuple = ()
+    mcap: McapConfig | None = None
+    rerun: RerunConfig | None = None
+    alarms_path: Path | None = None
+    http: HttpConfig | None = None
+
+    def machine(self, name: str) -> MachineConfig:
+        for m in self.machines:
+            if m.name == name:
+                return m
+        raise KeyError(name)
+
+
+def _fail(where: str, msg: str):
+    raise DaemonConfigError(f"{where}: {msg}")
+
+
+def _check_keys(d, where: str, known):
+    if not isinstance(d, dict):
+        _fail(where, f"must be a table, not {type(d).__name__}")
+    unknown = sorted(set(d) - set(known))
+    if unknown:
+        _fail(where, f"unknown key {unknown[0]!r} (known: {', '.join(sorted(known))})")
+
+
+def _get(d, key, where, kind, default=_REQUIRED, *, lo=None, gt=None, choices=None):
+    if key not in d:
+        if default is _REQUIRED:
+            _fail(where, f"missing required key {key!r}")
+        return default
+    v = d[key]
+    what = f"{key} = {v!r}"
+    if kind == "str":
+        if not isinstance(v, str) or not v.strip():
+            _fail(where, f"{what} must be a non-empty string")
+        if choices is not None and v not in choices:
+            _fail(where, f"{what} must be one of {', '.join(repr(c) for c in choices)}")
+        return v
+    if kind == "bool":
+        if not isinstance(v, bool):
+            _fail(where, f"{what} must be true or false")
+        return v
+    if kind in ("float", "int"):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or (kind == "int" and not isinstance(v, int)):
+            _fail(where, f"{what} must be {'a whole number' if kind == 'int' else 'a number'}")
+        if not math.isfinite(v):
+            _fail(where, f"{what} must be finite")
+        if lo is not None and v < lo:
+            _fail(where, f"{what} must be >= {lo:g}")
+        if gt is not None and not v > gt:
+            _fail(where, f"{what} must be > {gt:g}")
+        return float(v) if kind == "float" else int(v)
+    if kind == "strlist":
+        if not isinstance(v, list) or not v or any(not isinstance(s, str) or not s.strip() for s in v):
+            _fail(where, f"{what} must be a non-empty list of non-empty strings")
+        dup = sorted({s for s in v if v.count(s) > 1})
+        if dup:
+            _fail(where, f"{key}: {dup[0]!r} listed twice")
+        return tuple(v)
+    if kind == "table":
+        if not isinstance(v, dict):
+            _fail(where, f"{key} must be a table")
+        return v
+    if kind == "tables":
+        if isinstance(v, dict):
+            v = [v]
+        if not isinstance(v, list) or any(not isinstance(x, dict) for x in v):
+            _fail(where, f"{key} must be an array of tables ([[{key}]])")
+        return v
+    raise AssertionError(kind)  # pragma: no cover - programming error
+
+
+def _path(base: Path, text: str) -> Path:
+    p = Path(os.path.expanduser(text))
+    return p if p.is_absolute() else (base / p)
+
+
+def _port(d, where, default):
+    p = _get(d, "port", where, "int", default, lo=0)
+    if p > 65535:
+        _fail(where, f"port = {p} must be <= 65535 (0: any free port)")
+    return p
+
+
+def _host(d, where):
+    h = _get(d, "host", where, "str", "127.0.0.1")
+    return h
+
+
+def _machine_probes(spec: str, base: Path, where: str):
+    """(name, ProbeInfo tuple) of a machine file (shipped name or path)."""
+    import model
+
+    cand = _path(base, spec)
+    target = str(cand) if cand.exists() else spec
+    try:
+        system = model.load_machine(target)
+    except SpiralwatchError as err:
+        _fail(where, f"machine_file = {spec!r}: {err}")
+    except OSError as err:
+        _fail(where, f"machine_file = {spec!r}: {err}")
+    infos = tuple(ProbeInfo(p.name, z_m=float(p.z), angle_deg=float(p.angle_deg), kind=str(p.kind))
+                  for p in system.probes)
+    return system.name, infos
+
+
+def _tracker_check(cls_path: str, options: dict, probes: tuple, where: str):
+    try:
+        TrackerAdapter.create(cls_path, options, probes)
+    except DaemonConfigError:
+        raise
+    except (SpiralwatchError, TypeError, ValueError) as err:
+        _fail(where, f"tracker options rejected by {cls_path}: {err}")
+
+
+def _parse_machine(d, i, base: Path, src: str):
+    where = f"{src}, [[machine]] #{i + 1}"
+    _check_keys(d, where, {"name", "machine_file", "probes", "tracker", "tracker_class"})
+    name = _get(d, "name", where, "str")
+    where = f"{src}, [[machine]] #{i + 1} {name!r}"
+    mfile = _get(d, "machine_file", where, "str", None)
+    probes = _get(d, "probes", where, "strlist", None)
+    infos = ()
+    if mfile is not None:
+        _mname, infos = _machine_probes(mfile, base, where)
+        known = [p.name for p in infos]
+        if probes is None:
+            if not known:
+                _fail(where, f"machine_file {mfile!r} declares no probes; list them in probes = [...]")
+            probes = tuple(known)
+        else:
+            bad = [p for p in probes if p not in known]
+            if bad:
+                _fail(where, f"probe {bad[0]!r} is not a probe of {mfile!r} (its probes: {', '.join(known) or 'none'})")
+            infos = tuple(p for p in infos if p.name in probes)
+    elif probes is None:
+        _fail(where, "give machine_file (shipped name or path) or probes = [...]")
+    if not infos:
+        infos = tuple(ProbeInfo(p) for p in probes)
+    tracker = dict(_get(d, "tracker", where, "table", {}))
+    cls_path = _get(d, "tracker_class", where, "str", DEFAULT_TRACKER)
+    _tracker_check(cls_path, tracker, probes, where + ", [machine.tracker]")
+    return MachineConfig(name=name, machine_file=mfile, probes=tuple(probes), probe_info=infos, tracker=tracker,
+                         tracker_class=cls_path)
+
+
+def parse_config(data: dict, *, base: Path | str = ".", source: str = "<config>") -> DaemonConfig:
+    """A :class:`DaemonConfig` from the parsed TOML ``data``; relative paths are resolved
+    against ``base`` (the directory of the config file). Raises DaemonConfigError."""
+    base = Path(base)
+    src = source
+    _check_keys(data, src, {"daemon", "limits", "machine", "sources", "sinks"})
+    dm = _get(data, "daemon", src, "table", {})
+    w = f"{src}, [daemon]"
+    _check_keys(dm, w, {"checkpoint_dir", "checkpoint_interval_s", "flush_interval_s", "replay_on_start",
+                        "log_level"})
+    ck_dir = _path(base, _get(dm, "checkpoint_dir", w, "str", "state"))
+    ck_int = _get(dm, "checkpoint_interval_s", w, "float", 30.0, gt=0)
+    fl_int = _get(dm, "flush_interval_s", w, "float", 1.0, gt=0)
+    replay = _get(dm, "replay_on_start", w, "bool", True)
+    level = _get(dm, "log_level", w, "str", "info", choices=("debug", "info", "warning", "error"))
+
+    lm = _get(data, "limits", src, "table", {})
+    w = f"{src}, [limits]"
+    lfields = {f.name: f for f in dataclasses.fields(Limits)}
+    _check_keys(lm, w, lfields)
+    lim = {}
+    for k, f in lfields.items():
+        kind = "int" if f.type in ("int", int) else "float"
+        lim[k] = _get(lm, k, w, kind, f.default, lo=0)
+    for k in ("max_line_bytes", "max_connections", "queue_batches"):
+        if lim[k] < 1:
+            _fail(w, f"{k} = {lim[k]} must be >= 1")
+    limits = Limits(**lim)
+
+    machines = [_parse_machine(m, i, base, src) for i, m in enumerate(_get(data, "machine", src, "tables", []))]
+    if not machines:
+        _fail(src, "no [[machine]]: a daemon watches at least one machine")
+    names = [m.name for m in machines]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        _fail(src, f"machine {dup[0]!r} is declared twice ([[machine]] names must be unique)")
+    safe = {}
+    for n in names:
+        other = safe.setdefault(safe_name(n), n)
+        if other != n:
+            _fail(src, f"machines {other!r} and {n!r} would share the recording directory {safe_name(n)!r}; "
+                  "rename one (letters, digits, '_', '.', '-')")
+
+    srcs = _get(data, "sources", src, "table", {})
+    _check_keys(srcs, f"{src}, [sources]", {"tcp", "opcua", "tail"})
+    tcp = None
+    if "tcp" in srcs:
+        w = f"{src}, [sources.tcp]"
+        t = _get(srcs, "tcp", f"{src}, [sources]", "table")
+        _check_keys(t, w, {"host", "port"})
+        tcp = TcpConfig(host=_host(t, w), port=_port(t, w, 7878))
+    opcua = []
+    for i, o in enumerate(_get(srcs, "opcua", f"{src}, [sources]", "tables", [])):
+        w = f"{src}, [[sources.opcua]] #{i + 1}"
+        _check_keys(o, w, {"url", "publishing_interval_ms", "pair_tolerance_s", "pair_timeout_s", "reconnect_s",
+                           "timeout_s", "queue_size", "probe"})
+        url = _get(o, "url", w, "str")
+        if not url.startswith("opc.tcp://"):
+            _fail(w, f"url = {url!r} must start with opc.tcp://")
+        plist = []
+        for j, p in enumerate(_get(o, "probe", w, "tables")):
+            wp = f"{w}, [[sources.opcua.probe]] #{j + 1}"
+            _check_keys(p, wp, {"machine", "probe", "amplitude", "phase", "speed", "speed_rpm"})
+            mname = _get(p, "machine", wp, "str")
+            if mname not in names:
+                _fail(wp, f"machine = {mname!r} is not a [[machine]] (known: {', '.join(names)})")
+            pname = _get(p, "probe", wp, "str")
+            mc = machines[names.index(mname)]
+            if pname not in mc.probes:
+                _fail(wp, f"probe = {pname!r} is not a probe of machine {mname!r} ({', '.join(mc.probes)})")
+            speed = _get(p, "speed", wp, "str", None)
+            srpm = _get(p, "speed_rpm", wp, "float", None, lo=0)
+            if speed is None and srpm is None:
+                _fail(wp, "give the speed node id (speed = \"ns=...\") or a fixed speed_rpm")
+            plist.append(OpcuaProbe(mname, pname, _get(p, "amplitude", wp, "str"), _get(p, "phase", wp, "str"),
+                                    speed, srpm))
+        if not plist:
+            _fail(w, "no [[sources.opcua.probe]]")
+        opcua.append(OpcuaConfig(
+            url=url, probes=tuple(plist),
+            publishing_interval_ms=_get(o, "publishing_interval_ms", w, "float", 100.0, gt=0),
+            pair_tolerance_s=_get(o, "pair_tolerance_s", w, "float", 0.0, lo=0),
+            pair_timeout_s=_get(o, "pair_timeout_s", w, "float", 10.0, gt=0),
+            reconnect_s=_get(o, "reconnect_s", w, "float", 5.0, gt=0),
+            timeout_s=_get(o, "timeout_s", w, "float", 4.0, gt=0),
+            queue_size=_get(o, "queue_size", w, "int", 100, lo=1)))
+    tails = []
+    for i, t in enumerate(_get(srcs, "tail", f"{src}, [sources]", "tables", [])):
+        w = f"{src}, [[sources.tail]] #{i + 1}"
+        _check_keys(t, w, {"path", "machine", "format", "poll_interval_s", "start", "speed_rpm", "max_read_bytes"})
+        mname = _get(t, "machine", w, "str")
+        if mname not in names:
+            _fail(w, f"machine = {mname!r} is not a [[machine]] (known: {', '.join(names)})")
+        path = _path(base, _get(t, "path", w, "str"))
+        fmt = _get(t, "format", w, "str", "auto", choices=("auto", "csv", "mcap"))
+        if fmt == "auto":
+            suf = path.suffix.lower()
+            fmt = "mcap" if suf == ".mcap" else "csv" if suf in (".csv", ".txt", ".tsv") else None
+            if fmt is None:
+                _fail(w, f"path {str(path)!r}: cannot tell the format from {suf or 'no extension'!r}; "
+                      "set format = \"csv\" or \"mcap\"")
+        tails.append(TailConfig(path=path, machine=mname, format=fmt,
+                                poll_interval_s=_get(t, "poll_interval_s", w, "float", 0.5, gt=0),
+                                start=_get(t, "start", w, "str", "beginning", choices=("beginning", "end")),
+                                speed_rpm=_get(t, "speed_rpm", w, "float", None, lo=0),
+                                max_read_bytes=_get(t, "max_read_bytes", w, "int", 4 << 20, lo=4096)))
+    if tcp is None and not opcua and not tails:
+        _fail(src, "no source: configure [sources.tcp], [[sources.opcua]] or [[sources.tail]]")
+
+    sinks = _get(data, "sinks", src, "table", {})
+    _check_keys(sinks, f"{src}, [sinks]", {"mcap", "rerun", "alarms", "http"})
+    mcap = None
+    if "mcap" in sinks:
+        w = f"{src}, [sinks.mcap]"
+        s = _get(sinks, "mcap", f"{src}, [sinks]", "table")
+        _check_keys(s, w, {"dir", "compression", "chunk_size", "roll_size_mb", "roll_interval_s", "fsync",
+                           "recover_on_start"})
+        mcap = McapConfig(dir=_path(base, _get(s, "dir", w, "str", "recordings")),
+                          compression=_get(s, "compression", w, "str", "zstd", choices=("zstd", "lz4", "none")),
+                          chunk_size=_get(s, "chunk_size", w, "int", 256 << 10, lo=1024),
+                          roll_size_mb=_get(s, "roll_size_mb", w, "float", 64.0, gt=0),
+                          roll_interval_s=_get(s, "roll_interval_s", w, "float", 3600.0, gt=0),
+                          fsync=_get(s, "fsync", w, "bool", False),
+                          recover_on_start=_get(s, "recover_on_start", w, "bool", True))
+    rerun = None
+    if "rerun" in sinks:
+        w = f"{src}, [sinks.rerun]"
+        s = _get(sinks, "rerun", f"{src}, [sinks]", "table")
+        _check_keys(s, w, {"url", "application_id", "interval_s"})
+        url = _get(s, "url", w, "str")
+        if not url.startswith(("rerun+http://", "rerun+https://", "rerun://")):
+            _fail(w, f"url = {url!r}: use rerun+http://HOST:PORT/proxy")
+        rerun = RerunConfig(url=url, application_id=_get(s, "application_id", w, "str", "spiralwatch"),
+                            interval_s=_get(s, "interval_s", w, "float", 0.5, gt=0))
+    alarms_path = None
+    if "alarms" in sinks:
+        w = f"{src}, [sinks.alarms]"
+        s = _get(sinks, "alarms", f"{src}, [sinks]", "table")
+        _check_keys(s, w, {"path"})
+        alarms_path = _path(base, _get(s, "path", w, "str", "alarms.jsonl"))
+    http = None
+    if "http" in sinks:
+        w = f"{src}, [sinks.http]"
+        s = _get(sinks, "http", f"{src}, [sinks]", "table")
+        _check_keys(s, w, {"host", "port"})
+        http = HttpConfig(host=_host(s, w), port=_port(s, w, 9108))
+    return DaemonConfig(source=src, machines=tuple(machines), checkpoint_dir=ck_dir, checkpoint_interval_s=ck_int,
+                        flush_interval_s=fl_int, replay_on_start=replay, log_level=level, limits=limits, tcp=tcp,
+                        opcua=tuple(opcua), tail=tuple(tails), mcap=mcap, rerun=rerun, alarms_path=alarms_path,
+                        http=http)
+
+
+def load_config(path) -> DaemonConfig:
+    """Read and check DAEMON.toml (docs/daemon.md)."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise DaemonConfigError(f"{path}: no such configuration file") from None
+    except OSError as err:
+        raise DaemonConfigError(f"cannot read {path}: {err.strerror or err}") from err
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
+        raise DaemonConfigError(f"{path}: not valid TOML: {err}") from err
+    return parse_config(data, base=path.resolve().parent, source=str(path))
+
+
+_SAFE = re.compile(r"[^A-Za-z0-9_.-]+")
+
+
+def safe_name(name: str) -> str:
+    """A file-name-safe form of a machine name."""
+    s = _SAFE.sub("_", name).strip("._")
+    return s or "machine"

@@ -1,0 +1,188 @@
+"""``spiralwatch diagnose RECORDING --machine MACHINE [--whatif MOD.toml] [--json]``.
+
+From a recording (MCAP or CSV) to "which hot spot, which heat-input mechanism":
+
+1. read the samples (good quality only) and the events;
+2. cut the record into steady-speed segments (speed within max(5 rpm, 0.3 %) for at least
+   ``--min-segment`` minutes) and those at heat-input events (brushes_in / brushes_out,
+   heat_ratio, load, field_current): a piece after brushes_out (or heat_ratio 0) has the
+   heat input off;
+3. fit z_j(t) = c_j + b_j exp((alpha + i omega) t) to all probes of each piece at once
+   (monitor.tracking.batch.fit_spiral; onset profiled where no event marks the start). A spiral
+   needs a significant rotating part and a quarter turn; a long piece whose late part no
+   longer grows gives a growing (early) and a limit-circle (late) observation; a heat-off
+   piece with a significant straight decay measures q;
+4. monitor.diagnosis.diagnosis.diagnose on those observations; optionally monitor.diagnosis.whatif.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import model
+from monitor.cli import CliError, _table, add_json_option, command, emit_json, warn
+
+from monitor.diagnosis.observe import RPM, observations_from_recording
+
+
+# --------------------------------------------------------------------------- command
+
+
+def _args(p):
+    p.add_argument("recording", metavar="RECORDING", type=Path, help="MCAP (.mcap) or CSV recording")
+    p.add_argument("--machine", required=True, metavar="MACHINE",
+                   help=f"shipped machine name ({', '.join(model.available_machines())}) or a machine file path")
+    p.add_argument("--whatif", metavar="MOD.toml", type=Path,
+                   help="modification file (docs/diagnosis.md): new threshold at rated speed and new chart")
+    p.add_argument("--min-segment", type=float, default=20.0, metavar="MIN",
+                   help="shortest steady-speed piece analysed, minutes (default 20)")
+    p.add_argument("--max-period", type=float, default=12.0, metavar="H",
+                   help="longest spiral period accepted, hours (default 12; slower motion is drift)")
+    p.add_argument("--hotspots", metavar="LIST", help="comma list: restrict the candidate hot spots")
+    p.add_argument("--mechanisms", metavar="LIST", help="comma list: restrict the mechanisms")
+    add_json_option(p)
+
+
+def _fmt(x, spec=".3g", none="-"):
+    return none if x is None or (isinstance(x, float) and not math.isfinite(x)) else format(x, spec)
+
+
+@command(
+    "diagnose",
+    help="identify the hot spot and the heat-input mechanism of a recorded spiral",
+    description="Diagnose a recording: cut it into steady-speed pieces, fit the spiral of each "
+    "(growth alpha, spiral rate omega, rotating part per probe), and match them to the thermal "
+    "eigenvalues of every hot spot x mechanism the machine declares (direction, growth, q and h "
+    "plausibility, cross-speed consistency of p and q, probe pattern). Prints the ranking with "
+    "probabilities and evidence, 'not identifiable' with the reason when the data do not "
+    "discriminate, and for the winner the margin to the threshold, the speed ranges where "
+    "spirals grow and the governing rotor mode; --whatif evaluates a modification.",
+    arguments=_args,
+)
+def cmd_diagnose(args) -> int:
+    from monitor.diagnosis.diagnosis import diagnose
+    from monitor.io.csvfile import read_any
+
+    if not args.recording.exists():
+        raise CliError(f"recording {str(args.recording)!r} does not exist")
+    mod = None
+    if args.whatif is not None:
+        from monitor.diagnosis.whatif import load_modification
+
+        mod = load_modification(args.whatif)
+    system = model.load_machine(args.machine)
+    rec = read_any(args.recording)
+    warnings = []
+    if rec.metadata is not None and rec.metadata.machine and rec.metadata.machine != system.name:
+        warnings.append(f"the recording names machine {rec.metadata.machine!r}; diagnosing with {system.name!r}")
+    obs, rows, t_ref = observations_from_recording(rec, min_segment_s=60.0 * args.min_segment,
+                                                   max_period_s=3600.0 * args.max_period)
+    known = {p.name for p in system.probes}
+    unknown = sorted({p for r in rows for p in r["probes"] if p not in known})
+    if unknown:
+        warnings.append(f"probes not in the machine model (no pattern test for them): {', '.join(unknown)}")
+    for w in warnings:
+        warn(w)
+    hot = [s.strip() for s in args.hotspots.split(",")] if args.hotspots else None
+    mechs = [s.strip() for s in args.mechanisms.split(",")] if args.mechanisms else None
+    if not obs:
+        diag = None
+        verdict = ("not identifiable from these data: no spiral found (no steady-speed piece with a significant "
+                   "rotating part)")
+    else:
+        diag = diagnose(system, obs, hotspots=hot, mechanisms=mechs)
+        verdict = diag.reason
+    wi = None
+    if mod is not None:
+        if diag is None or diag.summary is None:
+            warnings.append("--whatif: no identified explanation to evaluate the modification for")
+            warn(warnings[-1])
+        else:
+            from monitor.diagnosis.whatif import what_if
+
+            s = diag.summary
+            wi = what_if(args.machine, system, s.hotspots, s.mechanism, s.q, s.p, mod)
+    if args.json:
+        emit_json("spiralwatch.diagnose/1", {
+            "recording": str(args.recording),
+            "machine": system.name,
+            "source": str(system.source),
+            "rated_speed_rpm": system.rated_speed / RPM if system.rated_speed else None,
+            "pieces": rows,
+            "identifiable": bool(diag.identifiable) if diag is not None else False,
+            "reason": verdict,
+            "diagnosis": diag.to_dict() if diag is not None else None,
+            "whatif": wi.to_dict() if wi is not None else None,
+            "warnings": warnings,
+        })
+        return 0
+    print(_text_report(args, system, rows, diag, verdict, wi, t_ref))
+    return 0
+
+
+def _text_report(args, system, rows, diag, verdict, wi, t_ref) -> str:
+    out = [f"{args.recording}: diagnosis with machine {system.name}", "", "steady-speed pieces (time since start h:mm)"]
+    tab = []
+    for r in rows:
+        spiral = r["used"] and r["heat"] is not False
+        per = (2 * math.pi / abs(r["omega_rad_s"]) / 60) if (spiral and r.get("omega_rad_s")) else None
+        heat = {True: "on", False: "off", None: "-"}[r["heat"]]
+        tab.append([r["label"], f"{r['speed_rpm']:.0f}", heat, _fmt(r.get("alpha_per_s") if r["used"] else None, "+.2e"),
+                    _fmt(per, ".1f"), _fmt(r.get("turns") if spiral else None, ".2f"), r["status"] or "-"])
+    out.append(_table(["time", "rpm", "heat", "alpha (1/s)", "period (min)", "turns", "status"], tab, "lrlrrrl")
+               if tab else "  none (no steady speed for the minimum piece length)")
+    out.append("")
+    if diag is None:
+        out.append(verdict)
+        return "\n".join(out)
+    out.append("ranking (probability; q and p of the candidate; tests passed / failed)")
+    tab = []
+    for r in diag.ranking[:10]:
+        tab.append([r.label, f"{r.probability:.3f}", _fmt(r.q), _fmt(r.p), f"{r.passed}/{r.failed}"])
+    out.append(_table(["candidate", "P", "q (1/s)", "p", "tests"], tab, "lrrrr"))
+    fam = ", ".join(f"{f}{' / ' + m if m else ''} {p:.3f}" for f, m, p in diag.families[:4])
+    out.append(f"  by location and mechanism: {fam}")
+    out.append("")
+    out.append(("IDENTIFIED: " if diag.identifiable else "") + verdict)
+    top = diag.winner or diag.ranking[0]
+    if top.candidate is not None:
+        out.append("")
+        out.append(f"evidence for {top.label}:")
+        for e in top.evidence:
+            mark = {True: "pass", False: "FAIL", None: "void"}[e.passed]
+            out.append(f"  [{mark}] {e.test}: {e.detail}")
+    for n in diag.notes:
+        out.append(f"  note: {n}")
+    s = diag.summary
+    if s is not None:
+        out.append("")
+        out.append(f"=> {s.sentence}")
+        out.append(f"  q = {s.q:.3g} 1/s (thermal time constant {1 / s.q / 60:.0f} min), p = {s.p:.3g}")
+        out.append(f"  at {s.operating_speed_rpm:.0f} rpm: h = {s.h_operating:.3g}, threshold h* = "
+                   f"{_fmt(s.h_star_operating)}, margin h*/h = {_fmt(s.margin, '.2f')}"
+                   + (" (unstable: spirals grow)" if s.margin is not None and s.margin < 1 else ""))
+        if s.rated_speed_rpm and abs(s.rated_speed_rpm - s.operating_speed_rpm) > 1:
+            out.append(f"  at rated {s.rated_speed_rpm:.0f} rpm: h = {_fmt(s.h_rated)}, h* = {_fmt(s.h_star_rated)}, "
+                       f"margin {_fmt(s.margin_rated, '.2f')}")
+        for sg in s.segments:
+            out.append(f"  {sg['speed_rpm']:.0f} rpm: {sg['observed']}"
+                       + (f", h = {sg['h']:.3g} vs h* = {_fmt(sg['h_star'])}" if sg.get("h") else "")
+                       + (f", q measured {sg['q_measured']:.3g} 1/s" if sg.get("q_measured") else ""))
+        gm = s.governing_mode
+        if gm:
+            out.append(f"  governing rotor mode at {s.operating_speed_rpm:.0f} rpm: {gm['frequency_hz']:.2f} Hz "
+                       f"({gm['frequency_cpm']:.0f} cpm), {gm['orientation']}, damping {100 * gm['damping_ratio']:.1f} %, "
+                       f"{gm['whirl']} whirl ({100 * gm['share']:.0f} % of the loop)")
+    if wi is not None:
+        d = wi.to_dict()
+        out.append("")
+        out.append(f"what-if: {d['name'] or args.whatif} ({'; '.join(d['changes']) or 'no change'})")
+        for n in d["notes"] + [f"unavailable: {u}" for u in d["unavailable"]]:
+            out.append(f"  {n}")
+        for key in ("before", "after"):
+            b = d[key]
+            rng = ", ".join(f"{x['from_rpm']:.0f}-{x['to_rpm']:.0f} rpm" for x in b["unstable_ranges"]) or "none"
+            out.append(f"  {key:6s}: at rated {d['rated_speed_rpm']:.0f} rpm h* = {_fmt(b['h_star_rated'])}, "
+                       f"h = {_fmt(b['h_rated'])}, margin {_fmt(b['margin_rated'], '.2f')}; spirals grow at {rng}")
+    return "\n".join(out)

@@ -1,0 +1,84 @@
+"""``spiralwatch report RECORDING [--machine M] -o OUT.html [--whatif MOD.toml]... [--pdf] [--json]``.
+
+One self-contained HTML file (figures embedded, no external resources) to mail: findings
+in plain language, machine and data summary, polar and trend plots with the fitted
+spirals, estimate tables, detection timeline and alarms, the diagnosis ranking with its
+evidence, the stability chart of the identified mechanism, the Campbell diagram and
+modification what-ifs (monitor.apps.report.report; docs/report.md). ``--pdf`` also prints it to
+OUT.pdf with headless Chromium.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from monitor.cli import CliError, add_json_option, command, emit_json
+
+
+def _args(p):
+    p.add_argument("recording", metavar="RECORDING", type=Path, help="MCAP (.mcap) or CSV recording")
+    p.add_argument("--machine", metavar="MACHINE", default=None,
+                   help="machine (shipped name or file) for the diagnosis, stability chart, Campbell diagram and "
+                        "what-ifs; default: the recording's metadata")
+    p.add_argument("-o", "--output", metavar="REPORT.html", type=Path, required=True,
+                   help="the HTML file to write (self-contained: figures embedded)")
+    p.add_argument("--whatif", metavar="MOD.toml", type=Path, action="append", default=[],
+                   help="modification file (format in docs/report.md and monitor/diagnosis/whatif.py); repeat for several. "
+                        "Default: one study with the heat input halved")
+    p.add_argument("--no-whatif", action="store_true", help="no what-if study at all")
+    p.add_argument("--campbell-points", type=int, default=36, metavar="N",
+                   help="speeds of the Campbell diagram, 0 to 1.5 x rated (default 36; 0 skips it)")
+    p.add_argument("--pdf", action="store_true",
+                   help="also print the report to REPORT.pdf with headless Chromium (error if none is installed)")
+    add_json_option(p)
+
+
+@command("report", help="write a self-contained HTML report of a recording (findings, plots, diagnosis)",
+         arguments=_args,
+         description="Replay a recording through the spiral tracker, fit and diagnose its spirals on the machine "
+                     "model, and write one self-contained HTML report (figures embedded, CSS inline, no external "
+                     "resources) that can be mailed: findings in plain language, machine and data summary, polar "
+                     "and trend plots with the fitted spirals, estimate table with intervals, detection timeline "
+                     "and alarms, diagnosis ranking with evidence, stability chart with the operating points and "
+                     "estimated heat ratios, Campbell diagram and modification what-ifs. --pdf prints it to PDF "
+                     "with headless Chromium.")
+def cmd_report(args) -> int:
+    from monitor.apps.report.report import SCHEMA, _stderr_progress, build_report, find_chromium, print_pdf, write_report
+
+    if not args.recording.exists():
+        raise CliError(f"recording {str(args.recording)!r} does not exist")
+    out = args.output
+    if out.suffix.lower() not in (".html", ".htm"):
+        raise CliError(f"-o {str(out)!r}: the report file name must end in .html")
+    if not out.resolve().parent.is_dir():
+        raise CliError(f"-o {str(out)!r}: directory {str(out.resolve().parent)!r} does not exist")
+    for w in args.whatif:
+        if not w.exists():
+            raise CliError(f"--whatif {str(w)!r} does not exist")
+    if args.campbell_points < 0 or args.campbell_points == 1:
+        raise CliError(f"--campbell-points {args.campbell_points}: use 0 (skip) or >= 2")
+    chromium = None
+    if args.pdf:
+        chromium = find_chromium()
+        if chromium is None:
+            raise CliError("--pdf needs headless Chromium, which was not found on PATH (Debian/Ubuntu: "
+                           "apt-get install chromium; or set SPIRALWATCH_CHROMIUM to the browser binary)")
+    if args.whatif:
+        from monitor.diagnosis.whatif import load_modification
+
+        mods = [load_modification(w) for w in args.whatif]  # errors before the long replay
+    else:
+        mods = []
+    rep = build_report(args.recording, args.machine, modifications=mods, default_whatif=not args.no_whatif,
+                       campbell_points=args.campbell_points, progress=_stderr_progress())
+    write_report(rep, out)
+    pdf = print_pdf(out, out.with_suffix(".pdf"), chromium=chromium) if args.pdf else None
+    if args.json:
+        emit_json(SCHEMA, {"html": str(out), "pdf": str(pdf) if pdf else None, "bytes": out.stat().st_size,
+                           **rep.to_dict()})
+    else:
+        print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB, {rep.figures} figures, {rep.seconds:.0f} s)"
+              + (f" and {pdf}" if pdf else ""))
+        for line in rep.findings[:3]:
+            print(f"  {line}")
+    return 0
