@@ -109,3 +109,53 @@ def test_cli_json_and_unreachable_scheduler(archive, tmp_path):
     assert res.stderr.startswith("spiralwatch: error: Dask scheduler") and "unreachable" in res.stderr
     res = _cli("fleet", str(tmp_path / "nothing"), "-o", str(tmp_path / "h"))
     assert res.returncode == 2 and "is not a directory" in res.stderr
+
+
+# --------------------------------------------------------------------------- diagnose --uncertainty
+
+
+@pytest.fixture(scope="module")
+def paper_obs():
+    from pathlib import Path
+
+    from monitor.diagnosis.observe import observations_from_recording
+    from monitor.io.mcapfile import read_mcap
+
+    rec = read_mcap(Path(__file__).resolve().parents[1] / "recordings" / "paper_test_3600rpm.mcap")
+    obs, _, _ = observations_from_recording(rec)
+    assert obs
+    return obs
+
+
+def test_perturbed_machines_are_seeded_and_bounded():
+    from monitor.apps.uncertainty import UncertaintyRanges, perturbed_system
+
+    r = UncertaintyRanges(bearing_sd=0.1, pedestal_sd=0.1)
+    def sig(s):  # every bearing table, the pedestals (in K0, C0, M) and the hot-spot shapes
+        parts = [s.K0.toarray().ravel(), s.C0.toarray().ravel(), s.M.toarray().ravel()]
+        parts += [np.ravel(getattr(t, k)) for t in s.tables for k in ("K", "C")]
+        parts += [np.ravel(h.T) for h in s.hotspots]
+        return np.concatenate(parts)
+
+    a, b, c = (sig(perturbed_system("tg450", r, s)) for s in (7, 7, 8))
+    assert np.array_equal(a, b) and not np.array_equal(a, c)
+    import model
+
+    assert np.array_equal(sig(perturbed_system("tg450", UncertaintyRanges(0, 0), 3)), sig(model.load_machine("tg450")))
+    with pytest.raises(model.ModelError, match="bearing_sd=-1"):
+        UncertaintyRanges(bearing_sd=-1)
+
+
+def test_uncertainty_study_zero_spread_and_cluster(paper_obs):
+    from monitor.apps.uncertainty import UncertaintyRanges, run_draws
+
+    still = run_draws("tg450", paper_obs, 2, ranges=UncertaintyRanges(0, 0))
+    assert still.agreement == 1.0 and still.nominal["answer"] == "SR1+SR2 / velocity"
+    assert all(d["margin"] == still.nominal["margin"] for d in still.draws)
+    r = UncertaintyRanges(bearing_sd=0.05, pedestal_sd=0.05)
+    serial = run_draws("tg450", paper_obs, 2, ranges=r, seed=11)
+    cluster = run_draws("tg450", paper_obs, 2, ranges=r, seed=11, workers=2)
+    assert cluster.to_dict() == serial.to_dict()
+    assert len({d["margin"] for d in serial.draws}) == 2  # the draws differ from each other
+    d = serial.to_dict()
+    assert d["schema"] == "spiralwatch.diagnose.uncertainty/1" and d["n"] == 2 and sum(d["answers"].values()) == 2

@@ -186,7 +186,7 @@ class FleetResult:
         return pd.DataFrame(self.rows, columns=list(COLUMNS))
 
 
-def _client(scheduler: str | None, workers: int):
+def dask_client(scheduler: str | None, workers: int):
     from distributed import Client, LocalCluster
 
     if scheduler:
@@ -233,7 +233,7 @@ def run_fleet(archive_dir, *, mapping=(), scheduler: str | None = None, workers:
     elif paths:
         from distributed import as_completed
 
-        client, cluster = _client(scheduler, workers)
+        client, cluster = dask_client(scheduler, workers)
         try:
             futures = client.map(analyse, [str(p) for p in paths], rels, machines, pure=False)
             for i, fut in enumerate(as_completed(futures), 1):

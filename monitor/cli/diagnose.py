@@ -21,7 +21,7 @@ import math
 from pathlib import Path
 
 import model
-from monitor.cli import CliError, _table, add_json_option, command, emit_json, warn
+from monitor.cli import CliError, _int_type, _table, add_json_option, command, emit_json, warn
 
 from monitor.diagnosis.observe import RPM, observations_from_recording
 
@@ -41,7 +41,29 @@ def _args(p):
                    help="longest spiral period accepted, hours (default 12; slower motion is drift)")
     p.add_argument("--hotspots", metavar="LIST", help="comma list: restrict the candidate hot spots")
     p.add_argument("--mechanisms", metavar="LIST", help="comma list: restrict the mechanisms")
+    p.add_argument("--uncertainty", type=_int_type("--uncertainty", 1), metavar="N",
+                   help="also diagnose on N machines with bearing and pedestal values drawn within "
+                        "--uncertainty-sd (log-normal); prints how often the answer holds and the spread of the "
+                        "margin, h* and q (monitor/apps/uncertainty.py)")
+    p.add_argument("--uncertainty-sd", type=_sd_pair, default=(0.1, 0.1), metavar="B,P",
+                   help="log-normal standard deviations of every bearing/seal coefficient and of every pedestal "
+                        "value (default 0.1,0.1: about +-10 %%)")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="--uncertainty on this Dask scheduler (tcp://host:8786)")
+    p.add_argument("--workers", type=_int_type("--workers", 0), default=0, metavar="N",
+                   help="--uncertainty on a local Dask cluster of N worker processes (default 0: serial)")
     add_json_option(p)
+
+
+def _sd_pair(text: str):
+    import argparse
+
+    try:
+        vals = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        vals = ()
+    if len(vals) != 2 or not all(0 <= v <= 2 for v in vals):
+        raise argparse.ArgumentTypeError(f"--uncertainty-sd {text!r}: two numbers B,P in [0, 2] (bearing, pedestal)")
+    return vals
 
 
 def _fmt(x, spec=".3g", none="-"):
@@ -103,6 +125,17 @@ def cmd_diagnose(args) -> int:
 
             s = diag.summary
             wi = what_if(args.machine, system, s.hotspots, s.mechanism, s.q, s.p, mod)
+    unc = None
+    if args.uncertainty and obs:
+        from monitor.apps.uncertainty import UncertaintyRanges, run_draws
+
+        b, pd_ = args.uncertainty_sd
+        unc = run_draws(args.machine, obs, args.uncertainty, hotspots=hot, mechanisms=mechs,
+                        ranges=UncertaintyRanges(bearing_sd=b, pedestal_sd=pd_),
+                        scheduler=args.scheduler, workers=args.workers)
+    elif args.uncertainty:
+        warnings.append("--uncertainty: no spiral observation to diagnose")
+        warn(warnings[-1])
     if args.json:
         emit_json("spiralwatch.diagnose/1", {
             "recording": str(args.recording),
@@ -114,11 +147,29 @@ def cmd_diagnose(args) -> int:
             "reason": verdict,
             "diagnosis": diag.to_dict() if diag is not None else None,
             "whatif": wi.to_dict() if wi is not None else None,
+            "uncertainty": unc.to_dict() if unc is not None else None,
             "warnings": warnings,
         })
         return 0
     print(_text_report(args, system, rows, diag, verdict, wi, t_ref))
+    if unc is not None:
+        print(_uncertainty_text(unc))
     return 0
+
+
+def _uncertainty_text(unc) -> str:
+    d = unc.to_dict()
+    r = d["ranges"]
+    out = ["", f"uncertainty: {d['n']} machines with bearing coefficients x exp({r['bearing_sd']:g} N(0,1)), "
+           f"pedestal values x exp({r['pedestal_sd']:g} N(0,1))",
+           f"  the nominal answer ({d['nominal']['answer']}) holds in {100 * d['agreement']:.0f} % of them; answers: "
+           + ", ".join(f"{k} {v}" for k, v in d["answers"].items())]
+    for key, label in (("margin", "margin h*/h at the operating speed"), ("h_star_rated", "threshold h* at rated"),
+                       ("q_per_s", "q (1/s)")):
+        qd = d[key]
+        if qd:
+            out.append(f"  {label}: {qd['p50']:.3g} (90 %: {qd['p05']:.3g} - {qd['p95']:.3g}, {qd['n']} draws)")
+    return "\n".join(out)
 
 
 def _text_report(args, system, rows, diag, verdict, wi, t_ref) -> str:
