@@ -402,7 +402,7 @@ def _error(message: str) -> None:
 # Command modules outside this file register themselves with @command on import; one
 # module per command family keeps one author per file.
 PLUGINS = ("monitor.cli.model_cmd", "monitor.cli.data", "monitor.cli.simulate", "monitor.cli.diagnose", "monitor.cli.replay", "monitor.cli.daemon", "monitor.cli.report",
-           "monitor.cli.fleet")
+           "monitor.cli.fleet", "monitor.cli.publish")
 
 
 def _load_plugins():
