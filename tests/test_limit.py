@@ -1,0 +1,222 @@
+"""Limit cycles of saturating hot spots (model.limit): closed forms, two solvers, statuses,
+errors, and the check against long runs of the slow-time simulator."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+import model
+from model.errors import ModelError
+from model.limit import SaturationLaw, compare_limit_cycles, limit_cycle, limit_cycles
+from model.thermal import loop_gains, thermal_modes, HeatInput
+
+RPM = math.pi / 30.0
+
+
+@pytest.fixture(scope="module")
+def tg450():
+    return model.load_machine("tg450")
+
+
+@pytest.fixture(scope="module")
+def demo():
+    return model.load_machine("demo_sr")
+
+
+# ----------------------------------------------------------------------------- the law
+
+
+def test_laws_match_the_simulator_definitions():
+    r = np.array([0.0, 0.5, 1.0, 3.0])
+    assert np.allclose(SaturationLaw("rational", 20.0).factor_r(r), 1 / (1 + r**2))
+    assert np.allclose(SaturationLaw("tanh", 20.0).factor_r(r), [1.0, *(np.tanh(r[1:]) / r[1:])])
+    assert SaturationLaw("rational", 20.0).factor(20.0) == 0.5
+    assert SaturationLaw("tanh", 10.0).factor(10.0) == pytest.approx(math.tanh(1.0))
+
+
+@pytest.mark.parametrize("law", [SaturationLaw("rational", 20.0), SaturationLaw("tanh", 7.0),
+                                 SaturationLaw.table([0, 1, 2, 4], [1, 0.6, 0.6, 0.1], 5.0)])
+def test_inverse_is_the_smallest_orbit_with_that_factor(law):
+    for y in (0.95, 0.6, 0.3, 0.11):
+        r = law.inverse_r(y)
+        assert law.factor_r(r) == pytest.approx(y, rel=1e-9)
+        assert law.factor_r(r * (1 - 1e-6)) >= y  # nothing smaller reaches y
+    assert law.inverse_r(1.0) == 0.0
+
+
+def test_table_floor_and_hold_beyond_the_end():
+    law = SaturationLaw.table([0, 1, 2], [1, 0.5, 0.4], 10.0)
+    assert law.floor == 0.4
+    assert law.factor_r(50.0) == 0.4
+    assert math.isinf(law.inverse_r(0.3))
+
+
+@pytest.mark.parametrize("kw, match", [
+    (dict(kind="rational", s_sat_um_pp=0.0), r"s_sat=0.0 um pp must be finite and > 0"),
+    (dict(kind="tanh", s_sat_um_pp=-3.0), r"s_sat=-3.0"),
+    (dict(kind="rational", s_sat_um_pp=float("nan")), r"s_sat=nan"),
+    (dict(kind="cubic", s_sat_um_pp=1.0), r"saturation law 'cubic': use one of rational, tanh, table"),
+    (dict(kind="rational", s_sat_um_pp=1.0, table_r=(0, 1), table_f=(1, 0.5)), r"takes no table"),
+    (dict(kind="table", s_sat_um_pp=1.0, table_r=(0, 1, 2), table_f=(1, 0.5, 0.7)),
+     r"f rises from 0.5 at r = 1 to 0.7 at r = 2 \(row 3\): a saturation law must not increase"),
+    (dict(kind="table", s_sat_um_pp=1.0, table_r=(0, 1), table_f=(1, 1)), r"does not decrease"),
+    (dict(kind="table", s_sat_um_pp=1.0, table_r=(0, 1), table_f=(0.9, 0.5)), r"f\(0\) = 0.9 must be 1"),
+    (dict(kind="table", s_sat_um_pp=1.0, table_r=(0.5, 1), table_f=(1, 0.5)), r"first row must be r = 0"),
+    (dict(kind="table", s_sat_um_pp=1.0, table_r=(0, 2, 1), table_f=(1, 0.5, 0.4)), r"r must strictly increase"),
+    (dict(kind="table", s_sat_um_pp=1.0, table_r=(0, 1), table_f=(1, -0.5)), r"must be >= 0"),
+    (dict(kind="table", s_sat_um_pp=1.0, table_r=(0,), table_f=(1,)), r"at least 2 rows"),
+    (dict(kind="table", s_sat_um_pp=0.0, table_r=(0, 1), table_f=(1, 0.5), source="law.csv"),
+     r"s_sat=0.0 um pp must be finite and > 0 \(law.csv\)"),
+])
+def test_bad_laws_are_refused_with_the_value_and_the_bound(kw, match):
+    with pytest.raises(ModelError, match=match):
+        SaturationLaw(**kw)
+
+
+# ----------------------------------------------------------------------------- physics
+
+
+@pytest.mark.parametrize("name, rpm, mech", [("tg450", 3600, "velocity"), ("tg450", 3000, "displacement"),
+                                             ("demo_sr", 3000, "displacement"), ("demo_sr", 4500, "displacement")])
+@pytest.mark.parametrize("kind", ["rational", "tanh"])
+def test_one_hot_spot_matches_the_quasi_static_closed_form(name, rpm, mech, kind):
+    """One hot spot: alpha(s) = q (h0 f(s/s_sat) Re G - 1), omega = q h Im G (THEORY.md section 6).
+
+    The exact reduced problem and the closed form differ by O(q/W) (~1e-5 here)."""
+    system = model.load_machine(name)
+    W, q, s_sat = rpm * RPM, 1e-3, 20.0
+    G = loop_gains(system, W, mech, ["SR1"])["SR1"]
+    assert G.real > 0
+    law = SaturationLaw(kind, s_sat)
+    h0 = 3.0 / G.real
+    lc = limit_cycle(system, W, mech, h0, law, q=q, hotspots=["SR1"])
+    assert lc.status == "limit_cycle"
+    r = law.inverse_r(1.0 / (h0 * G.real))
+    assert lc.orbit_um_pp[0] == pytest.approx(s_sat * r, rel=1e-3)
+    if kind == "rational":
+        assert lc.orbit_um_pp[0] == pytest.approx(s_sat * math.sqrt(2.0), rel=1e-3)
+    assert lc.omega_rad_s == pytest.approx(q * G.imag / G.real, rel=1e-3, abs=1e-3 * q)
+    assert lc.h_star == pytest.approx(1.0 / G.real, rel=1e-3)
+    # d alpha / d s = q h0 Re G f'(s / s_sat) / s_sat
+    eps = 1e-6
+    fprime = (law.factor_r(r + eps) - law.factor_r(r - eps)) / (2 * eps)
+    assert lc.dalpha_ds == pytest.approx(q * h0 * G.real * fprime / s_sat, rel=1e-2)
+    assert lc.stable and lc.dalpha_ds < 0
+
+
+def test_two_hot_spots_newton_and_fixed_point_agree(tg450):
+    law = SaturationLaw("rational", 20.0)
+    a = limit_cycle(tg450, 3600 * RPM, "velocity", 6.64, law)
+    b = limit_cycle(tg450, 3600 * RPM, "velocity", 6.64, law, method="fixed-point")
+    assert a.diagnostics["method"] == "newton" and b.diagnostics["method"] == "fixed-point"
+    assert np.allclose(a.orbit_um_pp, b.orbit_um_pp, rtol=1e-6)
+    assert np.allclose(a.probe_radius_um_pp, b.probe_radius_um_pp, rtol=1e-6)
+    assert a.period_s == pytest.approx(b.period_s, rel=1e-6)
+
+
+def test_the_cycle_is_neutral_and_self_consistent(tg450):
+    """With the reported saturated heat ratios the largest thermal growth rate is zero,
+    and the reported orbits are those the saturation law turns into those ratios."""
+    W, q = 3600 * RPM, 1e-3
+    law = SaturationLaw("tanh", 15.0)
+    lc = limit_cycle(tg450, W, "velocity", 4.0, law, q=q)
+    assert lc.status == "limit_cycle" and lc.stable and lc.direction == "forward"
+    assert np.allclose(lc.heat_ratio_eff, 4.0 * law.factor(lc.orbit_um_pp), rtol=1e-12)
+    inputs = [HeatInput(n, "velocity", q, h * q / W**2) for n, h in zip(lc.hotspots, lc.heat_ratio_eff)]
+    tm = thermal_modes(tg450, W, inputs)
+    assert abs(np.max(tm.alpha_per_s)) < 1e-8 * q
+    assert lc.period_s == pytest.approx(2 * math.pi / abs(tm.omega_rad_s[np.argmax(tm.alpha_per_s)]), rel=1e-6)
+    assert np.all(lc.orbit_um_pp > 0) and np.all(lc.bow_um > 0)
+    big = int(np.argmax(lc.probe_radius_um_pp))
+    assert lc.probe_phase_lag_diff_deg[big] == 0.0
+    assert np.all(np.abs(lc.probe_phase_lag_diff_deg) <= 180.0)
+
+
+def test_a_dense_table_reproduces_the_rational_law(tg450):
+    r = np.linspace(0.0, 20.0, 4001)
+    tab = SaturationLaw.table(r, 1 / (1 + r**2), 20.0)
+    a = limit_cycle(tg450, 3600 * RPM, "velocity", 6.64, tab)
+    b = limit_cycle(tg450, 3600 * RPM, "velocity", 6.64, SaturationLaw("rational", 20.0))
+    assert np.allclose(a.orbit_um_pp, b.orbit_um_pp, rtol=1e-4)
+
+
+# ----------------------------------------------------------------------------- no limit cycle
+
+
+def test_below_threshold_says_so(tg450):
+    lc = limit_cycle(tg450, 3600 * RPM, "velocity", 0.5, SaturationLaw("rational", 20.0))
+    assert lc.status == "below_threshold" and not lc.exists
+    assert "below the threshold" in lc.message and "no limit cycle" in lc.message
+    assert lc.h_star == pytest.approx(0.9657, rel=1e-3)
+    assert np.all(np.isnan(lc.orbit_um_pp)) and np.all(np.isnan(lc.probe_radius_um_pp))
+    assert lc.to_dict()["stable"] is None
+
+
+def test_no_unstable_mode_says_so(demo):
+    # velocity heat input at SR1 of demo_sr alone: Re G_b < 0 at 3600 rpm, no threshold at any h
+    lc = limit_cycle(demo, 3600 * RPM, "velocity", 50.0, SaturationLaw("rational", 20.0), hotspots=["SR1"])
+    assert lc.status == "no_threshold"
+    assert "no thermal mode" in lc.message and "grows" in lc.message
+    assert math.isnan(lc.h_star)
+
+
+def test_a_law_whose_floor_stays_above_threshold_is_unbounded(tg450):
+    law = SaturationLaw.table([0, 1, 2], [1, 0.6, 0.5], 20.0)
+    lc = limit_cycle(tg450, 3600 * RPM, "velocity", 4.0, law)  # 4 * 0.5 > h* = 0.97
+    assert lc.status == "unbounded" and "keeps growing" in lc.message
+    lc2 = limit_cycle(tg450, 3600 * RPM, "velocity", 1.5, law)  # 1.5 * 0.6 < 0.97 < 1.5
+    assert lc2.status == "limit_cycle" and lc2.stable
+
+
+@pytest.mark.parametrize("args, kw, match", [
+    ((0.0, "velocity", 6.64), {}, r"speed=0.0 rad/s must be finite and > 0"),
+    ((377.0, "velocity", -1.0), {}, r"h0=-1.0 must be finite and >= 0"),
+    ((377.0, "velocity", 6.64), {"q": 0.0}, r"q=0.0 1/s must be finite and > 0"),
+    ((377.0, "friction", 6.64), {}, r"unknown heat-input mechanism 'friction'"),
+    ((377.0, "velocity", 6.64), {"hotspots": ["SR9"]}, r"SR9"),
+    ((377.0, "velocity", 6.64), {"method": "secant"}, r"unknown method 'secant'"),
+])
+def test_bad_arguments_raise_model_errors(tg450, args, kw, match):
+    W, mech, h0 = args
+    with pytest.raises(ModelError, match=match):
+        limit_cycle(tg450, W, mech, h0, SaturationLaw("rational", 20.0), **kw)
+
+
+def test_law_must_be_a_saturation_law(tg450):
+    with pytest.raises(ModelError, match="must be a SaturationLaw"):
+        limit_cycle(tg450, 377.0, "velocity", 6.64, 20.0)
+
+
+# ----------------------------------------------------------------------------- sweep, what-if
+
+
+def test_sweep_holds_p_when_given_a_reference_speed(tg450):
+    law = SaturationLaw("rational", 20.0)
+    sw = limit_cycles(tg450, np.array([3200, 3600]) * RPM, "velocity", 6.64, law, h_reference_speed=3600 * RPM)
+    assert sw.cycles[0].h0 == pytest.approx(6.64 * (3200 / 3600) ** 2)
+    assert sw.cycles[1].h0 == pytest.approx(6.64)
+    assert sw.radius("NDE X").shape == (2,) and np.all(sw.radius("NDE X") > 0)
+    text = json.dumps(sw.to_dict(), allow_nan=False)
+    assert '"status": "limit_cycle"' in text
+    with pytest.raises(ModelError, match="probe 'nope'"):
+        sw.radius("nope")
+
+
+def test_tilting_pad_modification_drops_the_limit_cycle_below_30_percent(tg450):
+    """Eckert et al., section 4.5: 'the vibration level is expected to drop to less than
+    30 % of the original value' (tg450 -> tg450-modified, velocity model, 3600 rpm)."""
+    after = model.load_machine("tg450-modified")
+    law = SaturationLaw("rational", 20.0)
+    cmp_ = compare_limit_cycles(tg450, after, 3600 * RPM, "velocity", 6.64, law)
+    assert cmp_.before.exists and cmp_.after.exists
+    assert cmp_.after.h_star > 3 * cmp_.before.h_star
+    assert 0 < cmp_.orbit_ratio < 0.3
+    assert all(0 < v < 0.3 for v in cmp_.probe_ratio.values())
+    assert "% of the original" in cmp_.message and "s_sat = 20 um pp" in cmp_.message
+    json.dumps(cmp_.to_dict(), allow_nan=False)
+    # low-friction brushes on top (h times 0.1): below the new threshold, nothing left of the spiral
+    gone = compare_limit_cycles(tg450, after, 3600 * RPM, "velocity", 6.64, law, heat_factor_after=0.1)
+    assert gone.after.status == "below_threshold" and gone.orbit_ratio == 0.0
+    assert "no limit cycle" in gone.message
