@@ -385,7 +385,7 @@ class LimitCycleComparison:
 # ----------------------------------------------------------------------------- numerics
 
 
-def _mode_amplitudes(prob: ReducedProblem, probe_c: np.ndarray, lam: complex, x: np.ndarray):
+def mode_amplitudes(prob: ReducedProblem, probe_c: np.ndarray, lam: complex, x: np.ndarray):
     """(sigma, w, z) of a thermal shape x at lam: hot-spot forward orbits, bows, probe phasors.
 
     x_rot = H(lam) K_R T x; sigma_j = (1/2) [1, i] S_j x_rot; w_j = (1/2) [1, i] x_j;
@@ -420,7 +420,7 @@ class _Problem:
         tm = thermal_modes(self.system, self.W, inputs)
         i = int(np.argmax(tm.alpha_per_s))
         lam = complex(tm.eigenvalues[i])
-        sigma, w, z = _mode_amplitudes(self.prob, self.probe_c, lam, np.asarray(tm.hotspot_shape[i]))
+        sigma, w, z = mode_amplitudes(self.prob, self.probe_c, lam, np.asarray(tm.hotspot_shape[i]))
         return lam.real, lam, sigma, w, z
 
     def alpha(self, s_max, ratios):
@@ -600,7 +600,7 @@ def limit_cycle(system: RotorSystem, speed: float, mechanism: str, h0: float, la
                            f"h* = {h_star:.4g}: the spiral decays to the unbalance response, no limit cycle",
                            diagnostics=diag, **common)
     pr = _Problem(system, prob, probe_c, mechanism, h0, law, q)
-    sigma = _mode_amplitudes(prob, probe_c, 1j * (speed + omega_star[0]), shapes[0])[0]
+    sigma = mode_amplitudes(prob, probe_c, 1j * (speed + omega_star[0]), shapes[0])[0]
     ratios = np.abs(sigma) / np.max(np.abs(sigma))
     r0 = law.inverse_r(h_star / h0)
     if math.isinf(r0):
