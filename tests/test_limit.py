@@ -220,3 +220,155 @@ def test_tilting_pad_modification_drops_the_limit_cycle_below_30_percent(tg450):
     gone = compare_limit_cycles(tg450, after, 3600 * RPM, "velocity", 6.64, law, heat_factor_after=0.1)
     assert gone.after.status == "below_threshold" and gone.orbit_ratio == 0.0
     assert "no limit cycle" in gone.message
+
+
+# ----------------------------------------------------------------------------- against the simulator
+
+
+def _simulated_circle(machine, rpm, law, h0, s_sat, q, hours, orbit_unbalance_um_pp=0.5):
+    """Run the slow-time simulator (monitor.apps.simulate) to its limit circle.
+
+    A residual unbalance of ``orbit_unbalance_um_pp`` at SR1 (1 % of the limit orbit)
+    starts the spiral; the radius at each probe is the mean distance of the noiseless 1x
+    phasor (truth table) from its mean over the last turn."""
+    from monitor.apps.scenario import parse_scenario
+    from monitor.apps.simulate import simulate
+
+    sc = {
+        "scenario": {"name": "limit", "machine": machine, "start": "2021-06-15T00:00:00+00:00",
+                     "duration": f"{hours} h"},
+        "sampling": {"interval_s": 600, "truth_interval_s": 60},
+        "unbalance": [{"z": 13.0, "me_kg_m": 0.01}],
+        "unbalance_target": {"hotspot": "SR1", "orbit_um_pp": orbit_unbalance_um_pp},
+        "hotspot": [{"name": n, "mechanism": "velocity", "q": q, "h": h0, "h_speed_rpm": rpm,
+                     "saturation_um_pp": s_sat, "saturation": law} for n in ("SR1", "SR2")],
+        "schedule": [{"t": 0, "speed_rpm": rpm}],
+    }
+    truth = simulate(parse_scenario(sc)).recording.truth
+    return truth
+
+
+def _check_against_simulation(system, machine, rpm, law, h0, s_sat, q, hours):
+    lc = limit_cycle(system, rpm * RPM, "velocity", h0, SaturationLaw(law, s_sat), q=q)
+    assert lc.status == "limit_cycle" and lc.stable
+    truth = _simulated_circle(machine, rpm, law, h0, s_sat, q, hours)
+    t = truth["t_s"].to_numpy() - truth["t_s"].iloc[0]
+    assert t[-1] > 2 * lc.period_s
+    last = t >= t[-1] - lc.period_s
+    for j, p in enumerate(lc.probes):
+        z = (truth[f"z_re_um[{p}]"] + 1j * truth[f"z_im_um[{p}]"]).to_numpy()[last]
+        radius = 2 * np.mean(np.abs(z - z.mean()))
+        # the issue asks for 5 %; measured 1e-4 to 3e-4 (O(q/W) model difference and the
+        # 1 % unbalance): 1 % still catches a wrong orbit ratio, law or probe scaling
+        assert radius == pytest.approx(lc.probe_radius_um_pp[j], rel=0.01), p
+    for j, h in enumerate(lc.hotspots):
+        orbit = truth[f"orbit_um_pp[{h}]"].to_numpy()[last]
+        assert np.mean(orbit) == pytest.approx(lc.orbit_um_pp[j], rel=0.01), h
+    # the vector turns at the model's rate: the phase of the rotating part advances by omega t
+    p = lc.probes[int(np.argmax(lc.probe_radius_um_pp))]
+    z = (truth[f"z_re_um[{p}]"] + 1j * truth[f"z_im_um[{p}]"]).to_numpy()[last]
+    turn = np.unwrap(np.angle(z - z.mean()))
+    rate = np.polyfit(t[last], turn, 1)[0]
+    assert rate == pytest.approx(lc.omega_rad_s, rel=0.01)
+
+
+def test_limit_circle_matches_a_long_simulation(tg450):
+    """tg450, velocity model, h0 = 6.64 and s_sat = 20 um pp (the paper's numbers), 3600 rpm."""
+    _check_against_simulation(tg450, "tg450", 3600, "rational", 6.64, 20.0, 1e-3, 8)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("rpm", [3200, 3500, 3600])
+@pytest.mark.parametrize("law, h0, s_sat", [("rational", 6.64, 20.0), ("tanh", 6.64, 20.0), ("rational", 1.75, 60.0),
+                                            ("tanh", 2.0, 30.0)])
+def test_limit_circles_match_long_simulations(tg450, rpm, law, h0, s_sat):
+    _check_against_simulation(tg450, "tg450", rpm, law, h0, s_sat, 1e-3, 30)
+
+
+# ----------------------------------------------------------------------------- h0 and s_sat from circles
+
+
+def _observed(system, rpm, h0, law, q, probe="NDE X", **kw):
+    from monitor.diagnosis.limitfit import LimitObservation
+
+    lc = limit_cycle(system, rpm * RPM, "velocity", h0, law, q=q)
+    return LimitObservation(rpm, probe, lc.radius(probe), lc.period_s, **kw), lc
+
+
+def test_fit_from_circles_at_two_speeds_recovers_h0_and_s_sat(tg450):
+    from monitor.diagnosis.limitfit import fit_saturation
+
+    law, q = SaturationLaw("rational", 30.0), 5e-4
+    o1, _ = _observed(tg450, 3600, 1.75, law, q, direction="forward")
+    o2, _ = _observed(tg450, 3200, 1.75 * (3200 / 3600) ** 2, law, q, probe="END Y")
+    fit = fit_saturation(tg450, [o1, o2], "velocity")
+    assert fit.status == "identified", fit.message
+    assert fit.h0 == pytest.approx(1.75, rel=1e-4)
+    assert fit.s_sat_um_pp == pytest.approx(30.0, rel=1e-4)
+    assert fit.q_per_s == pytest.approx(q, rel=1e-4)
+    assert np.allclose(fit.predicted_radius_um_pp, [o1.radius_um_pp, o2.radius_um_pp], rtol=1e-4)
+    json.dumps(fit.to_dict(), allow_nan=False)
+
+
+def test_fit_from_one_circle_and_its_early_growth(tg450):
+    from monitor.diagnosis.limitfit import fit_saturation
+    import dataclasses
+
+    law, q, h0 = SaturationLaw("tanh", 25.0), 1e-3, 3.0
+    o, _ = _observed(tg450, 3600, h0, law, q)
+    W = 3600 * RPM
+    growth = float(np.max(thermal_modes(tg450, W, model.shared_heat_ratio(tg450, W, "velocity", h0, q)).alpha_per_s))
+    fit = fit_saturation(tg450, [dataclasses.replace(o, growth_per_s=growth)], "velocity", law="tanh")
+    assert fit.status == "identified", fit.message
+    assert fit.h0 == pytest.approx(h0, rel=1e-4)
+    assert fit.s_sat_um_pp == pytest.approx(25.0, rel=1e-4)
+    assert fit.law == SaturationLaw("tanh", fit.s_sat_um_pp)
+
+
+def test_one_circle_alone_gives_the_family_and_says_so(tg450):
+    from monitor.diagnosis.limitfit import fit_saturation
+
+    law, q = SaturationLaw("rational", 30.0), 5e-4
+    o, lc = _observed(tg450, 3600, 1.75, law, q)
+    fit = fit_saturation(tg450, [o], "velocity")
+    assert fit.status == "family" and math.isnan(fit.h0)
+    assert "identifies only" in fit.message
+    assert fit.q_per_s == pytest.approx(q, rel=0.03)  # from the period at the threshold shape
+    assert np.all(fit.family_h0 > lc.h_star)
+    # every member reproduces the circle's orbit (equal-orbit approximation: within the hot spots' spread)
+    for s_sat, h in list(zip(fit.family_s_sat_um_pp, fit.family_h0))[::8]:
+        other = limit_cycle(tg450, 3600 * RPM, "velocity", h, SaturationLaw("rational", s_sat), q=q)
+        assert other.radius("NDE X") == pytest.approx(o.radius_um_pp, rel=0.05)
+
+
+def test_fit_refuses_a_candidate_that_turns_the_other_way(tg450):
+    from monitor.diagnosis.limitfit import fit_saturation
+
+    o, _ = _observed(tg450, 3600, 1.75, SaturationLaw("rational", 30.0), 5e-4, direction="backward")
+    fit = fit_saturation(tg450, [o], "velocity")
+    assert fit.status == "inconsistent" and "other way" in fit.message
+
+
+@pytest.mark.parametrize("kw, match", [
+    (dict(speed_rpm=3600, probe="NDE X", radius_um_pp=-1.0, period_s=3600), r"radius_um_pp=-1.0 must be finite and > 0"),
+    (dict(speed_rpm=3600, probe="NDE X", radius_um_pp=10.0, period_s=float("inf")), r"period_s=inf"),
+    (dict(speed_rpm=3600, probe="NDE X", radius_um_pp=10.0, period_s=3600, direction="up"), r"direction='up'"),
+    (dict(speed_rpm=3600, probe="NDE X", radius_um_pp=10.0, period_s=3600, growth_per_s=-1e-4), r"growth_per_s"),
+])
+def test_bad_observations_are_refused(kw, match):
+    from monitor.diagnosis.limitfit import LimitFitError, LimitObservation
+
+    with pytest.raises(LimitFitError, match=match):
+        LimitObservation(**kw)
+
+
+def test_fit_checks_probe_law_and_count(tg450):
+    from monitor.diagnosis.limitfit import LimitFitError, LimitObservation, fit_saturation
+
+    o = LimitObservation(3600, "NDE Z", 10.0, 3600)
+    with pytest.raises(LimitFitError, match=r"probe 'NDE Z'.*have: DE X"):
+        fit_saturation(tg450, [o], "velocity")
+    with pytest.raises(LimitFitError, match="no limit circles"):
+        fit_saturation(tg450, [], "velocity")
+    with pytest.raises(LimitFitError, match="law 'cubic'"):
+        fit_saturation(tg450, [LimitObservation(3600, "NDE X", 10.0, 3600)], "velocity", law="cubic")
