@@ -649,6 +649,15 @@ def limit_cycle(system: RotorSystem, speed: float, mechanism: str, h0: float, la
     )
 
 
+def heat_ratio_at(h0: float, speed: float, mechanism: str, reference_speed: float | None = None) -> float:
+    """h0 at spin speed W: held (``reference_speed`` None) or h0 (W / W_ref)^(k+1) with p held."""
+    if reference_speed is None:
+        return float(h0)
+    if not (math.isfinite(reference_speed) and reference_speed > 0):
+        raise ModelError(f"reference speed {reference_speed} rad/s for h0 must be finite and > 0")
+    return float(h0) * (speed / reference_speed) ** (mechanism_order(mechanism) + 1)
+
+
 def limit_cycles(system: RotorSystem, speeds, mechanism: str, h0: float, law: SaturationLaw, *, q: float = 1e-3,
                  hotspots=None, h_reference_speed: float | None = None, h_max: float = 1e4,
                  progress=None) -> LimitCycleSweep:
@@ -661,12 +670,9 @@ def limit_cycles(system: RotorSystem, speeds, mechanism: str, h0: float, law: Sa
     speeds = np.atleast_1d(np.asarray(speeds, float))
     if speeds.size == 0:
         raise ModelError("limit cycles: no speeds given")
-    if h_reference_speed is not None and not (math.isfinite(h_reference_speed) and h_reference_speed > 0):
-        raise ModelError(f"limit cycles: reference speed {h_reference_speed} rad/s must be finite and > 0")
-    k = mechanism_order(mechanism)
     out = []
     for n, W in enumerate(speeds):
-        h = h0 if h_reference_speed is None else h0 * (W / h_reference_speed) ** (k + 1)
+        h = heat_ratio_at(h0, W, mechanism, h_reference_speed)
         out.append(limit_cycle(system, W, mechanism, h, law, q=q, hotspots=hotspots, h_max=h_max))
         if progress is not None:
             progress(n + 1, len(speeds))

@@ -372,3 +372,86 @@ def test_fit_checks_probe_law_and_count(tg450):
         fit_saturation(tg450, [], "velocity")
     with pytest.raises(LimitFitError, match="law 'cubic'"):
         fit_saturation(tg450, [LimitObservation(3600, "NDE X", 10.0, 3600)], "velocity", law="cubic")
+
+
+# ----------------------------------------------------------------------------- the command line
+
+
+def _cli(capsys, *argv):
+    from monitor import cli
+
+    code = cli.main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def _strict_json(text):
+    def bad(token):
+        raise AssertionError(f"non-JSON constant {token}")
+
+    assert text.count("\n") == 1
+    return json.loads(text, parse_constant=bad)
+
+
+def test_cli_limit_before_after_json_and_plot(capsys, tmp_path):
+    png = tmp_path / "amp.png"
+    code, out, err = _cli(capsys, "model", "limit", "tg450", "--mechanism", "velocity", "--h", "6.64",
+                          "--saturation-um-pp", "20", "--speeds", "3200,3600", "--compare", "tg450-modified",
+                          "--plot", str(png), "--json")
+    assert code == 0, err
+    d = _strict_json(out)
+    assert d["schema"] == "spiralwatch.model.limit/1"
+    assert d["saturation"] == {"law": "rational", "s_sat_um_pp": 20.0}
+    assert [r["status"] for r in d["results"]] == ["limit_cycle", "limit_cycle"]
+    r3600 = d["results"][1]
+    assert r3600["speed_rpm"] == 3600.0 and r3600["stable"] is True and r3600["direction"] == "forward"
+    assert set(r3600["probes"]) == set(d["probes"]) and r3600["probes"]["NDE X"]["radius_um_pp"] > 0
+    ratios = d["compare"]["ratios"]
+    assert ratios[0]["orbit_ratio"] == 0.0  # 3200 rpm: below the modified machine's threshold
+    assert 0 < ratios[1]["orbit_ratio"] < 0.3 and "% of the original" in ratios[1]["message"]
+    assert png.exists() and png.stat().st_size > 10_000 and d["plot"] == str(png)
+    code, out, err = _cli(capsys, "model", "limit", "tg450", "--h", "6.64", "--saturation-um-pp", "20",
+                          "--compare", "tg450-modified")
+    assert code == 0, err
+    assert "s_sat = 20 um pp" in out and "% of the original" in out and "stable" in out
+
+
+def test_cli_limit_modification_file_and_law_table(capsys, tmp_path):
+    mod = tmp_path / "brushes.toml"
+    mod.write_text('name = "low-friction brushes"\n[heat]\nratio_factor = 0.54\n')
+    table = tmp_path / "law.csv"
+    r = np.linspace(0, 12, 1201)
+    table.write_text("r,f\n# the rational law, tabulated\n" + "".join(f"{a:.6g},{1 / (1 + a * a):.9g}\n" for a in r))
+    code, out, err = _cli(capsys, "model", "limit", "tg450", "--h", "6.64", "--saturation-um-pp", "20",
+                          "--law-table", str(table), "--modification", str(mod), "--json")
+    assert code == 0, err
+    d = _strict_json(out)
+    assert d["saturation"]["law"] == "table" and d["compare"]["heat_factor"] == 0.54
+    direct = compare_limit_cycles(model.load_machine("tg450"), model.load_machine("tg450"), 3600 * RPM, "velocity",
+                                  6.64, SaturationLaw("rational", 20.0), heat_factor_after=0.54)
+    assert d["compare"]["ratios"][0]["orbit_ratio"] == pytest.approx(direct.orbit_ratio, rel=1e-3)
+
+
+@pytest.mark.parametrize("extra, match", [
+    (["--saturation-um-pp", "0"], "must be > 0"),
+    (["--saturation-um-pp", "20", "--law-table", "{bad}"], "must not increase with amplitude"),
+    (["--saturation-um-pp", "20", "--law-table", "{missing}"], "cannot read it"),
+    (["--saturation-um-pp", "20", "--heat-factor", "0.5"], "--heat-factor needs --compare"),
+    (["--saturation-um-pp", "20", "--compare", "tg450-modified", "--modification", "{bad}"], "not both"),
+    (["--saturation-um-pp", "20", "--speeds", "0,3600"], "must be > 0"),
+    (["--saturation-um-pp", "20", "--plot", "amp.jpg"], "must end in .png"),
+])
+def test_cli_limit_user_errors_are_one_line(capsys, tmp_path, extra, match):
+    bad = tmp_path / "bad.csv"
+    bad.write_text("0,1\n1,0.5\n2,0.6\n")
+    extra = [a.format(bad=bad, missing=tmp_path / "nope.csv") for a in extra]
+    code, out, err = _cli(capsys, "model", "limit", "tg450", "--h", "5", *extra)
+    assert code == 2
+    assert match in err and "Traceback" not in err
+    assert err.strip().splitlines()[-1].startswith(("spiralwatch: error:", "spiralwatch model limit: error:"))
+
+
+def test_cli_limit_no_cycle_is_an_answer_not_an_error(capsys):
+    code, out, err = _cli(capsys, "model", "limit", "tg450", "--h", "0.5", "--saturation-um-pp", "20")
+    assert code == 0
+    assert "below threshold" in out and "no limit cycle" in err

@@ -403,6 +403,7 @@ def _error(message: str) -> None:
 # module per command family keeps one author per file.
 PLUGINS = ("monitor.cli.model_cmd", "monitor.cli.data", "monitor.cli.simulate", "monitor.cli.diagnose", "monitor.cli.replay", "monitor.cli.daemon", "monitor.cli.report",
            "monitor.cli.fleet", "monitor.cli.publish")
+PLUGINS += ("monitor.cli.limit",)  # model limit (issue 19); it imports model_cmd for the "model" group
 
 
 def _load_plugins():

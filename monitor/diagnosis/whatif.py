@@ -500,3 +500,28 @@ def what_if(spec, system, hotspots, mechanism, q, p, mod: Modification, *, speed
     after = _study(new, hotspots, mechanism, q, p, speeds, rated, mod.heat_ratio_factor)
     return WhatIfResult(mod, tuple(hotspots), mechanism, float(q), float(p), float(rated), before, after,
                         tuple(notes), tuple(unavailable))
+
+
+def limit_cycle_what_if(spec, system, mod: Modification, speeds_rpm, mechanism: str, h0: float, law, *,
+                        q: float = 1e-3, hotspots=None, h_speed_rpm=None, heat_factor=None, progress=None):
+    """Limit-circle amplitude before and after ``mod`` at each speed (model.limit).
+
+    The same saturating heat input h = h0 f(s / s_sat) (``law``: model.limit.SaturationLaw;
+    h0 held, or given at ``h_speed_rpm`` with p held) on the machine and on the modified
+    one, h0 times ``heat_factor`` (default the modification's [heat] ratio_factor) after
+    it. Returns (the modified RotorSystem, tuple of model.limit.LimitCycleComparison,
+    notes, unavailable).
+    """
+    from model.limit import compare_limit_cycles, heat_ratio_at
+
+    new, notes, unavailable = apply_modification(spec, mod)
+    factor = mod.heat_ratio_factor if heat_factor is None else heat_factor
+    ref = None if h_speed_rpm is None else h_speed_rpm * RPM
+    out = []
+    for i, rpm in enumerate(speeds_rpm):
+        W = float(rpm) * RPM
+        out.append(compare_limit_cycles(system, new, W, mechanism, heat_ratio_at(h0, W, mechanism, ref), law, q=q,
+                                        hotspots=hotspots, heat_factor_after=factor))
+        if progress is not None:
+            progress(i + 1, len(speeds_rpm))
+    return new, tuple(out), tuple(notes), tuple(unavailable)
