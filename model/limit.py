@@ -59,14 +59,14 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import brentq
 
-from .errors import ModelError, SpiralwatchError
+from .errors import ModelError, SolverError, SpiralwatchError
 from .stability import thresholds_at
 from .system import RotorSystem
 from .system import _readonly as _ro
 from .thermal import HeatInput, ReducedProblem, mechanism_name, mechanism_order, thermal_modes
 
 LAWS = ("rational", "tanh", "table")
-STATUSES = ("limit_cycle", "below_threshold", "no_threshold", "unbounded")
+STATUSES = ("limit_cycle", "below_threshold", "no_threshold", "unbounded", "solver_failed")
 RPM = math.pi / 30.0
 
 
@@ -220,7 +220,9 @@ class LimitCycle:
     status : str
         "limit_cycle"; "below_threshold" (h0 <= h*: the spiral decays to the unbalance
         response); "no_threshold" (no thermal mode grows for any h up to ``h_max``);
-        "unbounded" (a table law whose floor keeps h above h*: the spiral keeps growing).
+        "unbounded" (a table law whose floor keeps h above h*: the spiral keeps growing);
+        "solver_failed" (only from :func:`limit_cycles`: the eigensolver failed at that
+        speed; the message says why).
     message : str
         One line saying what was found, with the numbers.
     mechanism : str
@@ -673,7 +675,13 @@ def limit_cycles(system: RotorSystem, speeds, mechanism: str, h0: float, law: Sa
     out = []
     for n, W in enumerate(speeds):
         h = heat_ratio_at(h0, W, mechanism, h_reference_speed)
-        out.append(limit_cycle(system, W, mechanism, h, law, q=q, hotspots=hotspots, h_max=h_max))
+        try:
+            out.append(limit_cycle(system, W, mechanism, h, law, q=q, hotspots=hotspots, h_max=h_max))
+        except SolverError as err:  # one speed the eigensolver cannot do does not end the sweep
+            names = [x.name for x in system.hotspots] if hotspots is None else list(hotspots)
+            out.append(_nan_result("solver_failed", f"{W / RPM:.6g} rpm: {err}", speed=W,
+                                   mechanism=mechanism_name(mechanism), h0=h, h_star=math.nan, law=law, q=q,
+                                   names=names, probes=tuple(p.name for p in system.probes), diagnostics={}))
         if progress is not None:
             progress(n + 1, len(speeds))
     first = out[0]
