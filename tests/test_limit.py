@@ -225,7 +225,7 @@ def test_tilting_pad_modification_drops_the_limit_cycle_below_30_percent(tg450):
 # ----------------------------------------------------------------------------- against the simulator
 
 
-def _simulated_circle(machine, rpm, law, h0, s_sat, q, hours, orbit_unbalance_um_pp=0.5):
+def _simulated_circle(machine, rpm, law, h0, s_sat, q, hours, orbit_unbalance_um_pp=0.5, h_speed_rpm=None):
     """Run the slow-time simulator (monitor.apps.simulate) to its limit circle.
 
     A residual unbalance of ``orbit_unbalance_um_pp`` at SR1 (1 % of the limit orbit)
@@ -240,7 +240,7 @@ def _simulated_circle(machine, rpm, law, h0, s_sat, q, hours, orbit_unbalance_um
         "sampling": {"interval_s": 600, "truth_interval_s": 60},
         "unbalance": [{"z": 13.0, "me_kg_m": 0.01}],
         "unbalance_target": {"hotspot": "SR1", "orbit_um_pp": orbit_unbalance_um_pp},
-        "hotspot": [{"name": n, "mechanism": "velocity", "q": q, "h": h0, "h_speed_rpm": rpm,
+        "hotspot": [{"name": n, "mechanism": "velocity", "q": q, "h": h0, "h_speed_rpm": h_speed_rpm or rpm,
                      "saturation_um_pp": s_sat, "saturation": law} for n in ("SR1", "SR2")],
         "schedule": [{"t": 0, "speed_rpm": rpm}],
     }
@@ -455,3 +455,29 @@ def test_cli_limit_no_cycle_is_an_answer_not_an_error(capsys):
     code, out, err = _cli(capsys, "model", "limit", "tg450", "--h", "0.5", "--saturation-um-pp", "20")
     assert code == 0
     assert "below threshold" in out and "no limit cycle" in err
+
+
+@pytest.mark.slow
+def test_fit_recovers_the_simulated_saturation_from_two_simulated_circles(tg450):
+    """Independent data: circles measured on simulator runs at 3200 and 3600 rpm (same p, q)."""
+    from monitor.diagnosis.limitfit import LimitObservation, fit_saturation
+
+    obs = []
+    for rpm in (3600, 3200):
+        truth = _simulated_circle("tg450", rpm, "rational", 1.75, 60.0, 1e-3, 30, h_speed_rpm=3600)
+        t = truth["t_s"].to_numpy() - truth["t_s"].iloc[0]
+        last = t >= t[-1] - 4 * 3600
+        z = (truth["z_re_um[NDE X]"] + 1j * truth["z_im_um[NDE X]"]).to_numpy()[last]
+        # circle through the points (|z|^2 = 2 Re(conj(c) z) + const, linear least squares): no whole turn needed
+        A = np.column_stack([2 * z.real, 2 * z.imag, np.ones(len(z))])
+        a, b, k = np.linalg.lstsq(A, np.abs(z) ** 2, rcond=None)[0]
+        c = a + 1j * b
+        radius = math.sqrt(k + abs(c) ** 2)
+        rate = np.polyfit(t[last], np.unwrap(np.angle(z - c)), 1)[0]
+        obs.append(LimitObservation(rpm, "NDE X", 2 * radius, 2 * math.pi / abs(rate),
+                                    "forward" if rate > 0 else "backward"))
+    fit = fit_saturation(tg450, obs, "velocity")
+    assert fit.status == "identified", fit.message
+    assert fit.h0 == pytest.approx(1.75, rel=0.02)
+    assert fit.s_sat_um_pp == pytest.approx(60.0, rel=0.02)
+    assert fit.q_per_s == pytest.approx(1e-3, rel=0.02)
