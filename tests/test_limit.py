@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import model
 from model.errors import ModelError
@@ -73,6 +75,42 @@ def test_table_floor_and_hold_beyond_the_end():
 def test_bad_laws_are_refused_with_the_value_and_the_bound(kw, match):
     with pytest.raises(ModelError, match=match):
         SaturationLaw(**kw)
+
+
+_CI = bool(__import__("os").environ.get("CI"))
+
+
+@settings(max_examples=60, deadline=None, derandomize=_CI)
+@given(steps=st.lists(st.tuples(st.floats(0.01, 3.0), st.floats(0.0, 0.5)), min_size=1, max_size=8),
+       y=st.floats(0.01, 0.999))
+def test_table_law_inverse_is_the_first_crossing(steps, y):
+    """Any non-increasing table: f(inverse(y)) = y where y lies above the floor, and no smaller r reaches y."""
+    r = np.concatenate([[0.0], np.cumsum([a for a, _ in steps])])
+    f = np.concatenate([[1.0], np.maximum(1.0 - np.cumsum([b for _, b in steps]), 0.0)])
+    if f[-1] >= 1.0:
+        with pytest.raises(ModelError, match="does not decrease"):
+            SaturationLaw.table(r, f, 10.0)
+        return
+    law = SaturationLaw.table(r, f, 10.0)
+    x = law.inverse_r(y)
+    if y <= law.floor:
+        assert math.isinf(x)
+        return
+    assert law.factor_r(x) == pytest.approx(y, abs=1e-12)
+    grid = np.linspace(0.0, x, 200)[:-1]
+    assert np.all(law.factor_r(grid) >= y - 1e-12)
+
+
+@settings(max_examples=8, deadline=None, derandomize=_CI)
+@given(a=st.floats(1.2, 8.0), b=st.floats(1.2, 8.0), kind=st.sampled_from(["rational", "tanh"]))
+def test_more_heat_gives_a_larger_stable_cycle(tg450, a, b, kind):
+    """The limit orbit grows with h0 (one law, one machine, 3600 rpm) and every cycle is stable."""
+    lo, hi = sorted((a, b))
+    law = SaturationLaw(kind, 20.0)
+    c_lo = limit_cycle(tg450, 3600 * RPM, "velocity", lo, law)
+    c_hi = limit_cycle(tg450, 3600 * RPM, "velocity", hi, law)
+    assert c_lo.stable and c_hi.stable
+    assert np.max(c_hi.orbit_um_pp) >= np.max(c_lo.orbit_um_pp) * (1 - 1e-9)
 
 
 # ----------------------------------------------------------------------------- physics
