@@ -41,6 +41,7 @@ class ReplayResult:
     diagnosis_error: str = ""
     outputs: dict = field(default_factory=dict)
     seconds: float = 0.0
+    estimates: tuple = ()  # the logged estimates (one per estimate_every_s and per state change)
 
     def to_dict(self) -> dict:
         return {
@@ -53,6 +54,13 @@ class ReplayResult:
             "diagnosis_error": self.diagnosis_error or None,
             "outputs": {k: str(v) for k, v in self.outputs.items()}, "seconds": self.seconds,
         }
+
+    def to_frame(self):
+        """The logged estimates as a pandas DataFrame, one row per estimate and probe
+        (columns: :func:`monitor.sinks.frames.estimates_frame`)."""
+        from monitor.sinks.frames import estimates_frame
+
+        return estimates_frame(self.estimates)
 
 
 def _events_and_samples(rec: Recording):
@@ -76,6 +84,28 @@ def _events_and_samples(rec: Recording):
         yield e.t, "event", e
 
 
+class _Pacer:
+    """Sleeps so that recording time ``t`` is reached at wall time (t - t0) / pace; while
+    it waits it calls ``idle`` every ``tick`` seconds (a live viewer gets its data)."""
+
+    def __init__(self, pace, idle=None, tick=0.2):
+        self.pace, self.idle, self.tick = pace, idle, tick
+        self.wall0 = time.monotonic()
+        self.t0 = None
+
+    def wait(self, t: float) -> None:
+        if not self.pace:
+            return
+        self.t0 = t if self.t0 is None else self.t0
+        while True:
+            delay = (t - self.t0) / self.pace - (time.monotonic() - self.wall0)
+            if delay <= 0:
+                return
+            if self.idle is not None:
+                self.idle()
+            time.sleep(min(delay, self.tick))
+
+
 def replay(
     recording,
     *,
@@ -87,6 +117,10 @@ def replay(
     rrd: bool = True,
     diagnose=True,
     progress=None,
+    viewer_url: str | None = None,
+    spawn: bool = False,
+    on_alarm=None,
+    orientation: str = "bently",
 ) -> ReplayResult:
     """Run tracker and diagnosis over ``recording`` as if live.
 
@@ -102,6 +136,14 @@ def replay(
         Replay at ``pace`` times real time (sleeping between samples); None: as fast as
         possible.
     progress : callable(done, total), optional
+    viewer_url : str, optional
+        Stream to a rerun viewer (``rerun+http://HOST:PORT/proxy``) while replaying.
+    spawn : bool
+        Start a local rerun viewer and stream to it.
+    on_alarm : callable(Alarm), optional
+        Called with each alarm when the tracker raises it.
+    orientation : {"bently", "fixed"}
+        Polar orientation in rerun (:mod:`monitor.sinks.polar`).
     """
     t_start = time.perf_counter()
     path = Path(recording)
@@ -112,6 +154,7 @@ def replay(
     tracker = SpiralTracker(config)
     outputs = {}
     sink = log = None
+    live = bool(viewer_url or spawn)
     if out_dir is not None:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
@@ -119,22 +162,32 @@ def replay(
         sink = McapSink(outputs["mcap"], meta, flush_interval_s=None)
         results = ResultLog(sink)
         if rrd:
-            from monitor.sinks.rerun import RerunLog
-
             outputs["rrd"] = out / f"{path.stem}.rrd"
-            log = RerunLog(outputs["rrd"], machine=machine_name, probes=probes)
-            log.samples(rec.samples)
+    if "rrd" in outputs or live:
+        from monitor.sinks.polar import probe_angles
+        from monitor.sinks.rerun import RerunLog
+
+        log = RerunLog(outputs.get("rrd"), machine=machine_name, probes=probes, grpc_url=viewer_url, spawn=spawn,
+                       probe_angles=probe_angles(meta, probes), orientation=orientation)
+        if not live:
+            log.samples(rec.samples)  # a file only: every sample in one batch per probe
+    pending, next_flush = [], time.monotonic()
+
+    def flush():  # live: what has been replayed so far reaches the viewer
+        nonlocal next_flush
+        if log is not None and live:
+            log.estimates(pending)
+            pending.clear()
+            log.flush()
+        next_flush = time.monotonic() + 0.2
+
+    pacer = _Pacer(pace, flush if live else None)
     states, alarms, est_log = [], [], []
     last_state, next_est = "steady", -np.inf
     n = len(rec.samples)
     done = 0
-    wall0, t_rec0 = time.monotonic(), None
     for t, kind, obj in _events_and_samples(rec):
-        if pace:
-            t_rec0 = t if t_rec0 is None else t_rec0
-            delay = (t - t_rec0) / pace - (time.monotonic() - wall0)
-            if delay > 0:
-                time.sleep(min(delay, 1.0))
+        pacer.wait(t)
         if kind == "event":
             tracker.event(obj)
             if sink is not None:
@@ -144,12 +197,16 @@ def replay(
         done += 1
         if sink is not None:
             sink.write_sample(obj)
+        if log is not None and live:
+            log.sample(obj)
         for a in tracker.pop_alarms():
             alarms.append(a)
             if sink is not None:
                 results.alarm(a.to_dict())
             if log is not None:
                 log.alarm(a)
+            if on_alarm is not None:
+                on_alarm(a)
         if est is not None and (est.state != last_state or t >= next_est):
             if est.state != last_state:
                 change = {"version": 1, "t": est.t, "state": est.state, "previous": last_state,
@@ -159,9 +216,12 @@ def replay(
                     results.state(change)
                 last_state = est.state
             est_log.append(est)
+            pending.append(est)
             if sink is not None:
                 results.estimate(est)
             next_est = t + estimate_every_s
+        if live and time.monotonic() >= next_flush:
+            flush()
         if progress is not None and (done % 500 == 0 or done == n):
             progress(done, n)
     final = tracker.estimate
@@ -171,6 +231,9 @@ def replay(
             diag, diag_err = diagnose_recording(rec, machine_name)
         except SpiralwatchError as err:  # the replay's findings stand without a diagnosis
             diag_err = str(err)
+    elif diagnose:
+        diag_err = ("skipped: no machine (the recording's metadata names none); give --machine NAME|FILE "
+                    "to diagnose")
     t_end = float(rec.samples["t_s"].max()) if n else 0.0
     if sink is not None:
         if rec.truth is not None:
@@ -180,14 +243,14 @@ def replay(
             results.diagnosis(diag, t_end)
         sink.close()
     if log is not None:
-        log.estimates(est_log)
+        log.estimates(pending)
         log.diagnosis(diagnosis_markdown(diag, diag_err), t=t_end)
         log.close()
     counters = tracker.counters
     return ReplayResult(
         recording=str(path), machine=machine_name, n_samples=done, rejected=dict(counters.get("rejected", {})),
         states=tuple(states), alarms=tuple(alarms), final=final, segments=tracker.segments, diagnosis=diag,
-        diagnosis_error=diag_err, outputs=outputs, seconds=time.perf_counter() - t_start,
+        diagnosis_error=diag_err, outputs=outputs, seconds=time.perf_counter() - t_start, estimates=tuple(est_log),
     )
 
 
@@ -221,6 +284,11 @@ def _fmt_time(t):
     return time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime(t)) + " UTC"
 
 
+def alarm_line(a) -> str:
+    """One line for an alarm as it happens: time, kind, reason."""
+    return f"  {_fmt_time(a.t)}  {a.kind:9s} {a.reason}"
+
+
 def summary_text(res: ReplayResult) -> str:
     """A short plain-language summary: what was found, when, how sure."""
     out = [f"{Path(res.recording).name}: {res.n_samples} samples replayed in {res.seconds:.1f} s"
@@ -232,7 +300,7 @@ def summary_text(res: ReplayResult) -> str:
                    f"(steady-speed segments), e.g. {segs[0].reason}")
     for a in res.alarms:
         if a.kind in ("suspected", "confirmed", "cleared", "ended", "limit") or (a.kind == "segment" and len(segs) <= 6):
-            out.append(f"  {_fmt_time(a.t)}  {a.kind:9s} {a.reason}")
+            out.append(alarm_line(a))
     if not confirmed:
         out.append("  no spiral confirmed")
     f = res.final
@@ -254,7 +322,8 @@ def summary_text(res: ReplayResult) -> str:
         else:
             out.append(f"  diagnosis: not identifiable from these data ({d['reason']})")
     elif res.diagnosis_error:
-        out.append(f"  diagnosis failed: {res.diagnosis_error}")
+        skipped = res.diagnosis_error.startswith("skipped")
+        out.append(f"  diagnosis {'' if skipped else 'failed: '}{res.diagnosis_error}")
     for k, v in res.outputs.items():
         out.append(f"  wrote {k}: {v}")
     return "\n".join(out)
