@@ -223,3 +223,25 @@ def test_replay_cli_viewer_errors(capsys):
     assert cli.main(["replay", "--connect", "http://x", "--no-diagnosis"]) == 2
     assert "rerun+http://" in capsys.readouterr().err
     assert cli.main(["replay", "--connect", "--spawn"]) == 2
+
+
+def test_shipped_foxglove_layout_plots_fields_that_exist():
+    import re
+
+    from monitor.io.mcapfile import read_mcap
+    from monitor.io.schemas import BUILTIN_SCHEMAS as INPUT_SCHEMAS
+    from monitor.sinks.foxglove import TG450_PROBES, layout
+
+    root = Path(__file__).parents[1]
+    shipped = json.loads((root / "docs" / "foxglove-layout.json").read_text())
+    assert shipped == layout(TG450_PROBES)
+    assert TG450_PROBES == read_mcap(root / "recordings" / "paper_test_3600rpm.mcap").metadata.probe_names()
+    all_schemas = {**{t: s for t, (_n, s) in INPUT_SCHEMAS.items()}, **{t: s for t, (_n, s) in SCHEMAS.items()}}
+    n = 0
+    for cfg in shipped["configById"].values():
+        for p in cfg.get("paths", []):
+            topic, field = re.fullmatch(r"(/[\w/]+)(?:\{probe==\"[^\"]+\"\})?\.(\w+)", p["value"]).groups()
+            assert field in all_schemas[topic]["properties"], p["value"]
+            n += 1
+    assert n == 3 * len(TG450_PROBES) + 4  # amplitude, phase, rotating per probe; speed, period, growth, state
+    assert any(cfg.get("topicToRender") == TOPIC_LOG for cfg in shipped["configById"].values())
