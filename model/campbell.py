@@ -343,6 +343,21 @@ class Campbell:
     machine: str = ""
     diagnostics: dict = field(default_factory=dict)
 
+    def to_frame(self):
+        """The diagram as a pandas DataFrame, one row per speed and tracked mode:
+        ``speed_rad_s``, ``speed_rpm``, ``mode``, ``wd_rad_s``, ``frequency_cpm``,
+        ``damping_ratio``, ``whirl``, ``forward_fraction``, ``horizontal_fraction``."""
+        import pandas as pd
+
+        ns, k = self.wd_rad_s.shape
+        s, j = (x.ravel() for x in np.meshgrid(np.arange(ns), np.arange(k), indexing="ij"))
+        w = np.asarray(self.speeds_rad_s)[s]
+        return pd.DataFrame({"speed_rad_s": w, "speed_rpm": w * 30.0 / np.pi, "mode": j,
+                             "wd_rad_s": self.wd_rad_s.ravel(), "frequency_cpm": self.wd_rad_s.ravel() * 30.0 / np.pi,
+                             "damping_ratio": self.damping_ratio.ravel(), "whirl": self.whirl.ravel(),
+                             "forward_fraction": self.forward_fraction.ravel(),
+                             "horizontal_fraction": self.horizontal_fraction.ravel()})
+
     def to_dict(self) -> dict:
         ns, k = self.wd_rad_s.shape
         return {

@@ -2,7 +2,8 @@
 
 The only module of ``model`` that imports matplotlib (with the non-interactive Agg
 backend, imported lazily so that ``import model`` never pulls it in). Each function
-takes a result object and writes a PNG.
+takes a result object, draws into ``fig=`` (or ``ax=`` where the figure has one panel) or a
+new figure, and returns the matplotlib Figure; :func:`save_figure` writes it as a PNG.
 """
 
 from __future__ import annotations
@@ -29,7 +30,8 @@ def _pyplot():
     return plt
 
 
-def _save(fig, path) -> Path:
+def save_figure(fig, path) -> Path:
+    """Write ``fig`` to ``path`` (format from the suffix, PNG at 150 dpi) and close it."""
     path = Path(path)
     fig.savefig(path, dpi=DPI)
     import matplotlib.pyplot as plt
@@ -56,6 +58,30 @@ def _mark_positions(x, y, n=10):
     return idx
 
 
+def _axes(plt, fig, ax, nrows, ncols, figsize, **kw):
+    """(fig, axes (nrows, ncols)): ``ax`` alone for a one-panel figure, new axes in ``fig``,
+    or a new figure."""
+    if ax is not None:
+        if nrows * ncols != 1:
+            raise ValueError(f"ax=: this figure has {nrows * ncols} panels; pass fig= instead")
+        return ax.figure, np.array([[ax]])
+    if fig is None:
+        fig = plt.figure(figsize=figsize, layout="constrained")
+    return fig, fig.subplots(nrows, ncols, squeeze=False, **kw)
+
+
+def mode_colours(k: int) -> list:
+    """``k`` distinct colours: tab10, tab20 without its greys up to 18 modes (grey is the
+    1x line's), else evenly spaced on turbo."""
+    from matplotlib import colormaps
+
+    if k <= 10:
+        return [f"C{j}" for j in range(k)]
+    if k <= 18:
+        return [colormaps["tab20"](j) for j in range(20) if j not in (14, 15)][:k]
+    return [colormaps["turbo"](x) for x in np.linspace(0.05, 0.95, k)]
+
+
 def _isolated(y) -> np.ndarray:
     """Indices of finite values whose neighbours are not finite (no line segment joins them)."""
     ok = np.isfinite(np.asarray(y, float))
@@ -70,7 +96,7 @@ MECH_INPUT = {"displacement": "shaft displacement", "velocity": "shaft velocity"
 COMPARE_COLOUR = "tab:green"
 
 
-def plot_stability_chart(chart, path, rated_rpm=None, title=None, compare=None):
+def plot_stability_chart(chart, rated_rpm=None, title=None, compare=None, *, fig=None, ax=None):
     """Threshold heat ratio h* against speed (log scale), one panel per mechanism.
 
     As in Eckert et al., Fig. 9: displacement blue, velocity red, acceleration black;
@@ -80,7 +106,8 @@ def plot_stability_chart(chart, path, rated_rpm=None, title=None, compare=None):
     A panel without a line means no threshold up to ``chart.h_max``.
     ``compare``: a second chart (same mechanisms; e.g. the machine after a modification,
     Fig. 11) whose governing line is drawn over each panel, green dash-dotted.
-    Returns the path written.
+    ``fig``: draw into this figure; ``ax``: into this axis (one mechanism only).
+    Returns the Figure (:func:`save_figure` writes it).
     """
     plt = _pyplot()
     from matplotlib.lines import Line2D
@@ -99,8 +126,7 @@ def plot_stability_chart(chart, path, rated_rpm=None, title=None, compare=None):
         H2 = [np.asarray(compare.h_star)[idx[mech], :, 0] if mech in idx else None for mech in chart.mechanisms]
         D2 = [compare.direction[idx[mech], :, 0] if mech in idx else None for mech in chart.mechanisms]
     height = max(FIGSIZE[1], 2.3 * n_mech + 1.3)
-    fig, axes = plt.subplots(n_mech, 1, sharex=True, figsize=(FIGSIZE[0], height), constrained_layout=True,
-                             squeeze=False)
+    fig, axes = _axes(plt, fig, ax, n_mech, 1, (FIGSIZE[0], height), sharex=True)
     axes = axes[:, 0]
     for a, mech in enumerate(chart.mechanisms):
         ax = axes[a]
@@ -171,7 +197,7 @@ def plot_stability_chart(chart, path, rated_rpm=None, title=None, compare=None):
         name = f"{name} vs {compare.machine or 'compared machine'}"
     fig.suptitle(title or f"{name}: hot-spot stability chart (hot spots {hs}, q = {chart.q_per_s:g} 1/s)",
                  fontsize=11)
-    return _save(fig, path)
+    return fig
 
 
 def _runs(labels):
@@ -209,7 +235,7 @@ def _end_labels(ax, ends, gap=0.035):
         ax.text(x + 0.005 * (x1 - x0), f, s, transform=tr, fontsize=8, color=c, va="center", ha="left")
 
 
-def plot_campbell(campbell, path, rated_rpm=None, title=None, compare=None):
+def plot_campbell(campbell, rated_rpm=None, title=None, compare=None, *, fmax_cpm=None, fig=None, ax=None):
     """Two stacked panels: damped natural frequency (cpm) and damping ratio (%) against speed.
 
     Forward-whirling stretches solid, backward dashed; a mode whose nodes do not all whirl
@@ -218,16 +244,23 @@ def plot_campbell(campbell, path, rated_rpm=None, title=None, compare=None):
     labelled h / v where their horizontal energy share at rated speed (else at the last
     speed) makes it clear (>= 0.75 / <= 0.25). ``compare``: a second Campbell diagram
     (e.g. the machine after a modification, Eckert et al., Fig. 10), drawn in a second
-    column with the same axes. Returns the path written.
+    column with the same axes. ``fmax_cpm``: top of the frequency axis (default 1.5 x the
+    top speed, so heavily damped high branches do not squash the rest). Each mode has its
+    own colour (no repeats); a branch found at fewer than two speeds is not drawn or
+    labelled. ``fig``: draw into this figure. Returns the Figure (:func:`save_figure` writes it).
     """
+    if ax is not None:
+        raise ValueError("ax=: the Campbell diagram has two panels (frequency, damping); pass fig= instead")
     plt = _pyplot()
     from matplotlib.lines import Line2D
 
     diagrams = [campbell] if compare is None else [campbell, compare]
     figsize = FIGSIZE if compare is None else (1.75 * FIGSIZE[0], FIGSIZE[1])
-    fig, axes = plt.subplots(2, len(diagrams), sharex=True, sharey="row", figsize=figsize, constrained_layout=True,
-                             gridspec_kw={"height_ratios": [3, 2]}, squeeze=False)
-    top = max(_campbell_top(cb) for cb in diagrams)
+    fig, axes = _axes(plt, fig, None, 2, len(diagrams), figsize, sharex=True, sharey="row",
+                      gridspec_kw={"height_ratios": [3, 2]})
+    if fmax_cpm is not None and not fmax_cpm > 0:
+        raise ValueError(f"fmax_cpm = {fmax_cpm}: the top of the frequency axis must be > 0 cpm")
+    top = fmax_cpm or max(_campbell_top(cb) for cb in diagrams)
     zmax = max(_campbell_zmax(cb) for cb in diagrams)
     mode_handles = []
     for c, cb in enumerate(diagrams):
@@ -255,14 +288,13 @@ def plot_campbell(campbell, path, rated_rpm=None, title=None, compare=None):
     if compare is not None:
         name = f"{name} vs {compare.machine or 'compared machine'}"
     fig.suptitle(title or f"{name}: Campbell diagram (h / v: horizontal / vertical mode)", fontsize=11)
-    return _save(fig, path)
+    return fig
 
 
 def _campbell_top(campbell) -> float:
+    """Default top of the frequency axis: 1.5 x the top speed (cpm = rpm)."""
     rpm = np.asarray(campbell.speeds_rad_s) / RPM
-    cpm = np.asarray(campbell.wd_rad_s) * 60.0 / (2 * np.pi)
-    fmax = np.nanmax(cpm) if np.isfinite(cpm).any() else rpm[-1]
-    return 1.05 * max(fmax, rpm[-1], 1.0)
+    return 1.5 * max(float(rpm[-1]), 1.0)
 
 
 def _campbell_zmax(campbell) -> float:
@@ -284,8 +316,12 @@ def _campbell_panels(ax1, ax2, campbell, rated_rpm, top, zmax):
     ref = int(np.argmin(np.abs(rpm - rated_rpm))) if rated_rpm is not None else ns - 1
     mode_handles = []
     ends = []
+    colours = mode_colours(k)
     for j in range(k):
-        col = f"C{j % 10}"
+        good = np.flatnonzero(np.isfinite(cpm[:, j]))
+        if good.size < 2:  # found at one speed: no line to draw, so no label either
+            continue
+        col = colours[j]
         lab = _hv(hf[ref, j])
         fwd = ["f" if not np.isfinite(v) or v >= 0.5 else "b" for v in ff[:, j]]
         spinning = np.flatnonzero(rpm > 0)
@@ -297,9 +333,9 @@ def _campbell_panels(ax1, ax2, campbell, rated_rpm, top, zmax):
             ls = "-" if w == "f" else "--"
             ax1.plot(rpm[seg], cpm[seg, j], color=col, ls=ls, lw=1.6)
             ax2.plot(rpm[seg], zeta[seg, j], color=col, ls=ls, lw=1.6)
-        good = np.flatnonzero(np.isfinite(cpm[:, j]))
-        if good.size:
-            ends.append((cpm[good[-1], j], rpm[good[-1]], f"{j}{lab}", col))
+        inside = good[cpm[good, j] <= top]
+        if inside.size:  # the label at the line's last point inside the frequency range
+            ends.append((cpm[inside[-1], j], rpm[inside[-1]], f"{j}{lab}", col))
         mode_handles.append(Line2D([], [], color=col, lw=1.6, label=f"mode {j}" + (f" ({lab})" if lab else "")))
     ax1.plot(rpm, rpm, color="0.2", lw=1.0, zorder=1)
     i1 = int(0.3 * (ns - 1))

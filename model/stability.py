@@ -71,6 +71,20 @@ class StabilityChart:
         h = self.h_star[i]
         return np.where(np.all(np.isnan(h), axis=1), np.nan, np.nanmin(np.where(np.isnan(h), np.inf, h), axis=1))
 
+    def to_frame(self):
+        """The thresholds as a pandas DataFrame, one row per mechanism, speed and thermal
+        mode: ``mechanism``, ``speed_rad_s``, ``speed_rpm``, ``mode``, ``h_star`` (NaN: no
+        threshold up to h_max), ``omega_rad_s`` and ``direction`` (+1 forward, -1 backward,
+        0 none) at the threshold."""
+        import pandas as pd
+
+        n_mech, ns, m = self.h_star.shape
+        a, s, j = (x.ravel() for x in np.meshgrid(np.arange(n_mech), np.arange(ns), np.arange(m), indexing="ij"))
+        w = np.asarray(self.speeds_rad_s)[s]
+        return pd.DataFrame({"mechanism": np.asarray(self.mechanisms, object)[a], "speed_rad_s": w,
+                             "speed_rpm": w * 30.0 / np.pi, "mode": j, "h_star": self.h_star.ravel(),
+                             "omega_rad_s": self.omega_rad_s.ravel(), "direction": self.direction.ravel()})
+
     def to_dict(self) -> dict:
         out = []
         for a, mech in enumerate(self.mechanisms):

@@ -102,3 +102,27 @@ def test_modification_makes_the_spiral_small():
         return out
 
     assert excursion("modified_3600rpm.mcap") < 0.3 * excursion("paper_test_3600rpm.mcap")
+
+
+def test_replay_says_why_a_csv_without_machine_is_not_diagnosed(tmp_path, capsys):
+    code = cli.main(["replay", str(REC / "paper_test_3600rpm.csv"), "--out", str(tmp_path), "--no-rrd"])
+    out = capsys.readouterr().out
+    assert code == 0 and "diagnosis skipped: no machine" in out and "--machine" in out
+
+
+def test_diagnose_takes_the_machine_from_the_metadata(capsys):
+    import json
+
+    code = cli.main(["diagnose", str(REC / "displacement_backward.mcap"), "--json"])
+    doc = json.loads(capsys.readouterr().out)
+    assert code == 0 and doc["machine"] == "compressor_seal"
+    assert cli.main(["diagnose", str(REC / "paper_test_3600rpm.csv")]) == 2
+    assert "names no machine" in capsys.readouterr().err
+
+
+def test_convert_to_csv_does_not_claim_events(tmp_path, capsys):
+    out = tmp_path / "d.csv"
+    assert cli.main(["convert", str(REC / "displacement_backward.mcap"), str(out)]) == 0
+    cap = capsys.readouterr()
+    assert "4 events" in cap.err and "were not written" in cap.err
+    assert "events" not in cap.out and "8436 samples" in cap.out

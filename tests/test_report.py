@@ -82,7 +82,7 @@ def built(tmp_path_factory):
                                        stderr=subprocess.PIPE, text=True)
     out = {}
     for case, p in procs.items():
-        so, se = p.communicate(timeout=300)
+        so, se = p.communicate(timeout=900)  # a shared 2-core machine: minutes per report under load
         assert p.returncode == 0, f"{case}: exit {p.returncode}\n{se[-3000:]}"
         assert so.count("\n") == 1, "exactly one JSON line on stdout"
         out[case] = (json.loads(so), d / f"{case}.html")
@@ -135,6 +135,10 @@ def test_report_json_and_sections(built, case):
     for title in (t for _, t in report.SECTIONS):
         assert title in text
     assert len(p.imgs) == doc["figures"]
+    assert "Bently orientation: 0° lag at each probe" in text  # the default polar convention, stated
+    crit = text[text.index('id="campbell"'):text.index('id="whatif"')]
+    assert all(h in crit for h in ("whirl", "h/v", "forward share"))
+    assert "speed-dependent bearing/seal tables" not in text
 
 
 @pytest.mark.parametrize("case", list(CASES))

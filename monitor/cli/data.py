@@ -139,7 +139,8 @@ def cmd_convert(args) -> int:
         })
     else:
         what = f"{messages} messages" if fout == "mcap" else f"{rows} rows ({args.layout} layout)"
-        print(f"wrote {out}: {n_samples} samples, {len(rec.events)} events, {what}")
+        events = f", {len(rec.events)} events" if fout == "mcap" else ""  # CSV: none written (warned above)
+        print(f"wrote {out}: {n_samples} samples{events}, {what}")
     return status
 
 

@@ -1,4 +1,4 @@
-"""``spiralwatch diagnose RECORDING --machine MACHINE [--whatif MOD.toml] [--json]``.
+"""``spiralwatch diagnose RECORDING [--machine MACHINE] [--whatif MOD.toml] [--json]``.
 
 From a recording (MCAP or CSV) to "which hot spot, which heat-input mechanism":
 
@@ -31,8 +31,9 @@ from monitor.diagnosis.observe import RPM, observations_from_recording
 
 def _args(p):
     p.add_argument("recording", metavar="RECORDING", type=Path, help="MCAP (.mcap) or CSV recording")
-    p.add_argument("--machine", required=True, metavar="MACHINE",
-                   help=f"shipped machine name ({', '.join(model.available_machines())}) or a machine file path")
+    p.add_argument("--machine", default=None, metavar="MACHINE",
+                   help=f"shipped machine name ({', '.join(model.available_machines())}) or a machine file path; "
+                        "default: the machine named in the recording's metadata")
     p.add_argument("--whatif", metavar="MOD.toml", type=Path,
                    help="modification file (docs/diagnosis.md): new threshold at rated speed and new chart")
     p.add_argument("--min-segment", type=float, default=20.0, metavar="MIN",
@@ -93,8 +94,13 @@ def cmd_diagnose(args) -> int:
         from monitor.diagnosis.whatif import load_modification
 
         mod = load_modification(args.whatif)
-    system = model.load_machine(args.machine)
     rec = read_any(args.recording)
+    if args.machine is None:  # as replay and report: the machine the recording names
+        args.machine = rec.metadata.machine if rec.metadata is not None and rec.metadata.machine else None
+        if args.machine is None:
+            raise CliError(f"recording {str(args.recording)!r} names no machine in its metadata: give --machine "
+                           "NAME|FILE")
+    system = model.load_machine(args.machine)
     warnings = []
     if rec.metadata is not None and rec.metadata.machine and rec.metadata.machine != system.name:
         warnings.append(f"the recording names machine {rec.metadata.machine!r}; diagnosing with {system.name!r}")

@@ -289,6 +289,8 @@ def _campbell_args(p):
                        "(Eckert et al., Fig. 10: before / after)")
     add_json_option(p)
     add_plot_option(p, "the Campbell diagram (frequency and damping ratio against speed)")
+    p.add_argument("--max-cpm", type=_float_type("--max-cpm", gt=0), default=None, metavar="CPM",
+                   help="top of the plot's frequency axis in cpm (default 1.5 x the top speed)")
 
 
 @command(
@@ -320,9 +322,9 @@ def cmd_model_campbell(args) -> int:
             cb2 = model.campbell_diagram(other, rpm * RPM, n_modes=args.modes, method=args.method, progress=prog)
     at_rated = model.modes(system, system.rated_speed, args.modes, args.method) if rated else None
     if args.plot:
-        from model.plots import plot_campbell
+        from model.plots import plot_campbell, save_figure
 
-        plot_campbell(cb, args.plot, rated_rpm=rated, compare=cb2)
+        save_figure(plot_campbell(cb, rated_rpm=rated, compare=cb2, fmax_cpm=args.max_cpm), args.plot)
     if args.json:
         d = cb.to_dict()
         d.pop("machine", None)
@@ -545,9 +547,9 @@ def cmd_model_chart(args) -> int:
     if other is not None:
         chart2, _, summary2 = _chart_of(other, rpm, names, args, rated_rpm=rated)
     if args.plot:
-        from model.plots import plot_stability_chart
+        from model.plots import plot_stability_chart, save_figure
 
-        plot_stability_chart(chart, args.plot, rated_rpm=rated, compare=chart2)
+        save_figure(plot_stability_chart(chart, rated_rpm=rated, compare=chart2), args.plot)
     failures = chart.diagnostics.get("failures") or {}
     if args.json:
         d = chart.to_dict()
@@ -586,16 +588,19 @@ def cmd_model_chart(args) -> int:
     entries = [(float(rpm[i]), [(chart.h_star[a, i, 0], chart.direction[a, i, 0]) for a in range(len(chart.mechanisms))], "")
                for i in rows_i]
     if rated_chart is not None:
-        entries.append((rated, [(rated_chart.h_star[a, 0, 0], rated_chart.direction[a, 0, 0])
-                                for a in range(len(chart.mechanisms))], "  <- rated"))
-        entries.sort(key=lambda e: (e[0], e[2] == ""))
+        same = [k for k, e in enumerate(entries) if math.isclose(e[0], rated, rel_tol=1e-9)]
+        if same:  # the rated speed is one of --speeds: mark that row, do not repeat it
+            entries[same[0]] = (*entries[same[0]][:2], "<- rated")
+        else:
+            entries.append((rated, [(rated_chart.h_star[a, 0, 0], rated_chart.direction[a, 0, 0])
+                                    for a in range(len(chart.mechanisms))], "<- rated"))
+            entries.sort(key=lambda e: e[0])
     for r, vals, tag in entries:
         cells = [f"{r:.0f}"]
         for h, d in vals:
             cells.append("none" if not math.isfinite(h) else f"{h:.3g} {_direction_mark(d)}")
-        cells[-1] += tag
-        rows.append(cells)
-    out.append(_table(headers, rows))
+        rows.append(cells + [tag])  # the tag in a column of its own keeps the table aligned
+    out.append(_table(headers + [""], rows, "r" * len(headers) + "l"))
     out.append("")
     out += _summary_lines(summary, chart.mechanisms, rpm, args.h_max)
     if summary2 is not None:

@@ -28,6 +28,9 @@ def _args(p):
     p.add_argument("--no-whatif", action="store_true", help="no what-if study at all")
     p.add_argument("--campbell-points", type=int, default=36, metavar="N",
                    help="speeds of the Campbell diagram, 0 to 1.5 x rated (default 36; 0 skips it)")
+    p.add_argument("--polar", choices=("bently", "fixed"), default="bently",
+                   help="polar plot orientation: bently = 0 deg lag at each probe's angle, lag drawn against the "
+                        "rotation (default, Bently Nevada / System 1); fixed = 0 deg lag on +x, lag clockwise")
     p.add_argument("--pdf", action="store_true",
                    help="also print the report to REPORT.pdf with headless Chromium (error if none is installed)")
     add_json_option(p)
@@ -70,7 +73,7 @@ def cmd_report(args) -> int:
     else:
         mods = []
     rep = build_report(args.recording, args.machine, modifications=mods, default_whatif=not args.no_whatif,
-                       campbell_points=args.campbell_points, progress=_stderr_progress())
+                       campbell_points=args.campbell_points, orientation=args.polar, progress=_stderr_progress())
     write_report(rep, out)
     pdf = print_pdf(out, out.with_suffix(".pdf"), chromium=chromium) if args.pdf else None
     if args.json:

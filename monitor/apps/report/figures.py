@@ -1,13 +1,15 @@
 """Figures of the HTML report (``spiralwatch report``), drawn with matplotlib (Agg).
 
-Every function returns PNG bytes; :mod:`monitor.apps.report.report` embeds them as ``data:`` URIs.
+Every function returns a matplotlib Figure and takes ``fig=`` (one-axis figures also
+``ax=``) to draw into a caller's figure; :func:`png` renders one, and the report embeds
+the PNGs as ``data:`` URIs.
 
-Polar view convention: the 1x vector of a probe is the phasor z = (A/2) exp(-i phi)
-(A amplitude in um pp, phi the phase *lag*; docs/data-contract.md). The polar plots draw
-A exp(-i phi) = 2 z in the complex plane with x = Re, y = Im, y up, so that the radius reads
-in um pp; the phase lag then grows clockwise from the +x axis (0 deg right, 90 deg down,
-180 deg left, 270 deg up). A forward spiral (phase lag decreasing, omega > 0) turns
-counter-clockwise in this view, a backward spiral clockwise.
+Polar view convention (:mod:`monitor.sinks.polar`, the same as rerun's): the 1x vector of a
+probe is the phasor z = (A/2) exp(-i phi) (A amplitude in um pp, phi the phase *lag*;
+docs/data-contract.md), drawn at radius A (um pp), y up. Bently orientation (default): 0 deg
+lag at the probe's angle, lag growing against the rotation (clockwise, spin being from +x
+toward +y); fixed orientation: 0 deg lag on +x. Either way a forward spiral (phase lag
+decreasing, omega > 0) turns counter-clockwise, a backward spiral clockwise.
 """
 
 from __future__ import annotations
@@ -16,6 +18,8 @@ import io
 import math
 
 import numpy as np
+
+from monitor.sinks.polar import nice_step
 
 DPI = 110
 RC = {
@@ -73,6 +77,21 @@ def png(fig, dpi=DPI) -> bytes:
     return buf.getvalue()
 
 
+def _subplots(plt, fig, nrows=1, ncols=1, figsize=(10.5, 4.8), **kw):
+    """(figure, axes): new axes in ``fig`` when given (a caller's figure), else a new
+    constrained-layout figure of ``figsize``."""
+    if fig is None:
+        fig = plt.figure(figsize=figsize, layout="constrained")
+    return fig, fig.subplots(nrows, ncols, **kw)
+
+
+def _single(plt, fig, ax, figsize):
+    """(figure, axis) for a one-axis figure: ``ax`` (drawn into), a new axis in ``fig``, or a new figure."""
+    if ax is not None:
+        return ax.figure, ax
+    return _subplots(plt, fig, figsize=figsize)
+
+
 def _hours(t, t_ref):
     return (np.asarray(t, float) - t_ref) / 3600.0
 
@@ -117,7 +136,8 @@ def _clock(t) -> str:
 # --------------------------------------------------------------------------- polar plots
 
 
-def polar_plots(probes, t, Z, in_piece, fits, events, t_ref, *, ncols=2) -> bytes:
+def polar_plots(probes, t, Z, in_piece, fits, events, t_ref, *, ncols=2, angles=None, orientation="bently",
+                fig=None):
     """One polar plot per probe: measured 1x vectors, fitted spirals, start/end, events.
 
     Parameters
@@ -128,7 +148,21 @@ def polar_plots(probes, t, Z, in_piece, fits, events, t_ref, *, ncols=2) -> byte
     fits : list of dicts with ``t`` (M,), ``Z`` (M, k) complex, ``probes`` (k), ``label``,
         ``heat_input``: the fitted spiral of each piece
     events : Event list (heat events are marked on the data)
+    angles : dict, optional
+        {probe: angle (deg from +x toward +y)}; 0 for a probe not given.
+    orientation : {"bently", "fixed"}
+        :mod:`monitor.sinks.polar`: Bently (0 deg lag at the probe, lag drawn against
+        rotation) or fixed (0 deg on +x, lag clockwise). Radius: amplitude, um pp.
+    fig : matplotlib Figure, optional
+        Draw into this figure (its axes are added); default: a new figure.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
     """
+    from monitor.sinks.polar import check_orientation, rotation
+
+    check_orientation(orientation)
     plt = _plt()
     from matplotlib.lines import Line2D
 
@@ -137,8 +171,8 @@ def polar_plots(probes, t, Z, in_piece, fits, events, t_ref, *, ncols=2) -> byte
     nrows = int(math.ceil(n / ncols))
     with plt.rc_context(RC):
         size = 5.0 if ncols <= 2 else 4.1
-        fig, axes = plt.subplots(nrows, ncols, figsize=(size * ncols + 0.6, (size - 0.1) * nrows + 0.5),
-                                 squeeze=False, constrained_layout=True)
+        fig, axes = _subplots(plt, fig, nrows, ncols, figsize=(size * ncols + 0.6, (size - 0.1) * nrows + 0.5),
+                              squeeze=False)
         hrs = _hours(t, t_ref)
         norm = plt.Normalize(float(np.nanmin(hrs[in_piece])) if in_piece.any() else float(hrs.min()),
                              float(np.nanmax(hrs)) if hrs.size else 1.0)
@@ -146,12 +180,14 @@ def polar_plots(probes, t, Z, in_piece, fits, events, t_ref, *, ncols=2) -> byte
         heat_ev = [e for e in events if e.kind in ("brushes_in", "brushes_out", "heat_ratio")]
         for k, name in enumerate(probes):
             ax = axes[k // ncols][k % ncols]
-            z = 2.0 * Z[:, k]  # um pp radius
+            rot = 2.0 * rotation((angles or {}).get(name, 0.0), orientation)  # phasor -> plotted vector, um pp
+            z = rot * Z[:, k]
             ok = np.isfinite(z)
             zo, ho, ip = z[ok], hrs[ok], in_piece[ok]
-            focus = [zo[ip]] + [2.0 * f["Z"][:, list(f["probes"]).index(name)] for f in fits if name in f["probes"]]
+            focus = [zo[ip]] + [rot * f["Z"][:, list(f["probes"]).index(name)] for f in fits if name in f["probes"]]
             focus = np.concatenate(focus) if focus else zo
-            zoomed = _polar_frame(ax, zo if zo.size else np.zeros(1, complex), focus if focus.size else None)
+            zoomed = _polar_frame(ax, zo if zo.size else np.zeros(1, complex), focus if focus.size else None,
+                                  rot=rot / abs(rot))
             if zo.size:
                 ax.plot(zo[~ip].real, zo[~ip].imag, ".", ms=1.5, color="#bdbdbd", zorder=1)
                 if not zoomed:
@@ -166,7 +202,7 @@ def polar_plots(probes, t, Z, in_piece, fits, events, t_ref, *, ncols=2) -> byte
                 if name not in f["probes"]:
                     continue
                 j = list(f["probes"]).index(name)
-                zf = 2.0 * f["Z"][:, j]
+                zf = rot * f["Z"][:, j]
                 ax.plot(zf.real, zf.imag, color=FIT_COLOUR, lw=1.3 if f["heat_input"] else 1.0,
                         ls="-" if f["heat_input"] else "--", zorder=4)
                 if zf.size > 3:  # arrow head: the sense of rotation at the end of the fit
@@ -201,11 +237,12 @@ def polar_plots(probes, t, Z, in_piece, fits, events, t_ref, *, ncols=2) -> byte
         if sc is not None:
             cb = fig.colorbar(sc, ax=axes, shrink=0.6, pad=0.01, aspect=30)
             cb.set_label("time since start (h)")
-        return png(fig)
+        return fig
 
 
-def _polar_frame(ax, z, focus=None):
-    """Equal axes centred on the origin, amplitude circles (um pp) and phase-lag ticks.
+def _polar_frame(ax, z, focus=None, rot=1.0):
+    """Equal axes centred on the origin, amplitude circles (um pp) and phase-lag ticks;
+    ``rot`` = exp(i theta_p) places 0 deg lag (:func:`monitor.sinks.polar.rotation`).
 
     When the steady-speed data (``focus``) form a small cluster far from the origin, the
     view zooms onto them (the origin is then off the plot and a note gives the vector).
@@ -230,54 +267,46 @@ def _polar_frame(ax, z, focus=None):
         ax.set_ylim(-r, r)
         ax.axhline(0, color="#bbbbbb", lw=0.7, zorder=0)
         ax.axvline(0, color="#bbbbbb", lw=0.7, zorder=0)
-        step = _nice_step(r / 3.0)
+        step = nice_step(r / 3.0)
         radii = np.arange(step, r * 1.0001, step)
         lab_angle = math.radians(-60)
     else:
         c, half = zoom
         ax.set_xlim(c.real - half, c.real + half)
         ax.set_ylim(c.imag - half, c.imag + half)
-        step = _nice_step(half / 2.0)
+        step = nice_step(half / 2.0)
         r_lo, r_hi = max(abs(c) - 1.5 * half, 0.0), abs(c) + 1.5 * half
         radii = np.arange(math.ceil(r_lo / step) * step, r_hi, step)
         radii = radii[radii > 0]
         lab_angle = math.atan2(c.imag, c.real) - 0.35 * half / max(abs(c), 1e-9)
-        lag = math.degrees(-math.atan2(c.imag, c.real)) % 360
+        lag = math.degrees(-np.angle(c / rot)) % 360
         ax.text(0.02, 0.02, f"zoomed: origin off the plot\n(vector ≈ {abs(c):.3g} µm pp at {lag:.0f}° lag)",
                 transform=ax.transAxes, fontsize=7, color="#666666", ha="left", va="bottom")
-        for a in np.deg2rad(np.arange(0, 360, 15)):  # radial phase-lag rays through the view
+        for a in np.deg2rad(np.arange(0, 360, 15)) + np.angle(rot):  # radial phase-lag rays through the view
             ax.plot([0, 1e3 * r * math.cos(a)], [0, 1e3 * r * math.sin(a)], color="#eeeeee", lw=0.6, zorder=0)
     for rr in radii:
         ax.plot(rr * np.cos(th), rr * np.sin(th), color="#e0e0e0", lw=0.7, zorder=0)
         if zoom is None:
             ax.text(rr * math.cos(lab_angle), rr * math.sin(lab_angle), f"{rr:g}", fontsize=7,
                     color="#888888", ha="left", va="top")
-    ax.set_xlabel("Re (µm pp)")
-    ax.set_ylabel("Im (µm pp)")
+    ax.set_xlabel("µm pp")
+    ax.set_ylabel("µm pp")
     if zoom is not None:
         return True
-    for lag in (0, 90, 180, 270):  # lag grows clockwise: z ~ exp(-i lag)
-        a = -math.radians(lag)
+    for lag in (0, 90, 180, 270):  # lag grows against rotation (clockwise) from where rot puts 0
+        a = -math.radians(lag) + float(np.angle(rot))
         ax.text(0.93 * r * math.cos(a), 0.93 * r * math.sin(a), f"{lag}°", fontsize=7, color="#666666",
                 ha="center", va="center",
                 bbox={"boxstyle": "round,pad=0.15", "fc": "white", "ec": "none", "alpha": 0.8})
     return False
 
 
-def _nice_step(x):
-    if not x > 0:
-        return 1.0
-    e = 10 ** math.floor(math.log10(x))
-    for m in (1, 2, 2.5, 5, 10):
-        if m * e >= x:
-            return m * e
-    return 10 * e
 
 
 # --------------------------------------------------------------------------- trends
 
 
-def trends(probes, t, Z, speed, fits, events, alarms, t_ref) -> bytes:
+def trends(probes, t, Z, speed, fits, events, alarms, t_ref, *, fig=None):
     """Amplitude (um pp), phase lag (deg) and speed (rpm) against time, with the fitted
     spirals, the machine events (vertical lines) and the tracker alarms (markers)."""
     plt = _plt()
@@ -285,8 +314,8 @@ def trends(probes, t, Z, speed, fits, events, alarms, t_ref) -> bytes:
 
     hrs = _hours(t, t_ref)
     with plt.rc_context(RC):
-        fig, (a1, a2, a3) = plt.subplots(3, 1, sharex=True, figsize=(10.5, 7.6), constrained_layout=True,
-                                         gridspec_kw={"height_ratios": [3, 3, 1.4]})
+        fig, (a1, a2, a3) = _subplots(plt, fig, 3, 1, sharex=True, figsize=(10.5, 7.6),
+                                      gridspec_kw={"height_ratios": [3, 3, 1.4]})
         for k, name in enumerate(probes):
             col = f"C{k % 10}"
             z = Z[:, k]
@@ -352,21 +381,36 @@ def trends(probes, t, Z, speed, fits, events, alarms, t_ref) -> bytes:
             handles.append(Line2D([], [], marker=mk, ls="none", color=col, mec="black" if mk != "|" else col,
                                   label=lab))
         fig.legend(handles=handles, loc="outside lower center", ncol=min(len(handles), 8))
-        return png(fig)
+        return fig
 
 
 # --------------------------------------------------------------------------- detection timeline
 
 
-def timeline(states, alarms, events, rows, t0, t1, t_ref) -> bytes:
+class _LabelLanes:
+    """Greedy placement of labels [x0, x1] in ``n`` stacked lanes without overlap."""
+
+    def __init__(self, n: int):
+        self.ends = [-math.inf] * n
+
+    def place(self, x0: float, x1: float):
+        """The lowest lane free at x0 (then taken up to x1), or None."""
+        for k, end in enumerate(self.ends):
+            if x0 > end:
+                self.ends[k] = x1
+                return k
+        return None
+
+
+def timeline(states, alarms, events, rows, t0, t1, t_ref, *, fig=None):
     """Detection state of the tracker over time (band), alarms, events, and the steady-speed
     pieces the diagnosis analysed (with their finding)."""
     plt = _plt()
     from matplotlib.patches import Patch
 
     with plt.rc_context(RC):
-        fig, (a1, a2) = plt.subplots(2, 1, sharex=True, figsize=(10.5, 3.4), constrained_layout=True,
-                                     gridspec_kw={"height_ratios": [1.0, 1.3]})
+        fig, (a1, a2) = _subplots(plt, fig, 2, 1, sharex=True, figsize=(10.5, 3.4),
+                                  gridspec_kw={"height_ratios": [1.0, 1.3]})
         spans = []
         cur, ts = "steady", t0
         for s in states:
@@ -377,20 +421,28 @@ def timeline(states, alarms, events, rows, t0, t1, t_ref) -> bytes:
             if b > a:
                 a1.broken_barh([((a - t_ref) / 3600, (b - a) / 3600)], (0.2, 0.6),
                                facecolors=STATE_COLOURS.get(st, "#cccccc"), edgecolor="none")
-        last_x, k_lab = -1e9, 0
         span_h = max((t1 - t0) / 3600, 1e-9)
+        h_per_pt = span_h / (0.92 * fig.get_size_inches()[0] * 72.0)  # hours per typographic point
+        lanes = _LabelLanes(3)
+        hidden = 0
         for a in alarms:
             if a.kind in ("suspected", "confirmed", "cleared", "ended", "limit"):
                 mk, col, _ = ALARM_STYLE[a.kind]
                 x = (a.t - t_ref) / 3600
                 a1.plot(x, 0.5, mk, ms=11, color=col, mec="black", mew=0.6, zorder=5)
-                k_lab = k_lab + 1 if x - last_x < 0.04 * span_h else 0
-                last_x = x
-                a1.annotate(f"{_clock(a.t)} {ALARM_STYLE[a.kind][2]}", (x, 0.82), xytext=(3, 1 + 9 * (k_lab % 2)),
-                            textcoords="offset points", ha="left", va="bottom", fontsize=7, color="#263238")
+                text = f"{_clock(a.t)} {ALARM_STYLE[a.kind][2]}"
+                lane = lanes.place(x, x + (3 + 0.55 * 7 * len(text)) * h_per_pt)
+                if lane is None:  # no free lane: the marker stays, the alarm table below has the text
+                    hidden += 1
+                    continue
+                a1.annotate(text, (x, 0.82), xytext=(3, 1 + 9 * lane), textcoords="offset points", ha="left",
+                            va="bottom", fontsize=7, color="#263238")
             elif a.kind == "step":
                 a1.plot((a.t - t_ref) / 3600, 0.5, "|", ms=14, color="#455a64", mew=1.2, zorder=4)
-        a1.set_ylim(0, 1.45)
+        if hidden:
+            a1.text(1.0, 1.02, f"{hidden} more alarm label(s) left out where they would overlap (see the table)",
+                    transform=a1.transAxes, ha="right", va="bottom", fontsize=7, color="#6b7480")
+        a1.set_ylim(0, 1.75)
         a1.set_yticks([])
         a1.set_title("tracker detection state", loc="left", fontsize=9)
         a1.grid(False)
@@ -408,16 +460,21 @@ def timeline(states, alarms, events, rows, t0, t1, t_ref) -> bytes:
                 if not any(abs(o["t_start"] - b) < 3600 and o is not r for o in rows):
                     a2.broken_barh([((b - t_ref) / 3600, (r["t_end"] - b) / 3600)], (0.25, 0.5),
                                    facecolors="#eceff1", edgecolor="white")
-                    a2.text((0.5 * (b + r["t_end"]) - t_ref) / 3600, 0.5, "after the fitted spiral's end: not analysed",
-                            ha="center", va="center", fontsize=7, color="#546e7a", clip_on=True)
+                    note = "after the fitted spiral's end: not analysed"
+                    if 0.55 * 7 * len(note) + 4 <= (r["t_end"] - b) / 3600 / h_per_pt:
+                        a2.text((0.5 * (b + r["t_end"]) - t_ref) / 3600, 0.5, note, ha="center", va="center",
+                                fontsize=7, color="#546e7a", clip_on=True)
             heat_off = r.get("heat") is False
             used = r.get("used")
             col = "#1565c0" if heat_off and used else PIECE_SPIRAL if used else "#b0bec5"
             a2.broken_barh([((a - t_ref) / 3600, (b - a) / 3600)], (0.25, 0.5), facecolors=col, alpha=0.85,
                            edgecolor="white")
-            txt = f"{r['speed_rpm']:.0f} rpm: {r.get('status') or '-'}"
-            a2.text((0.5 * (a + b) - t_ref) / 3600, 0.5, txt, ha="center", va="center", fontsize=7, color="white"
-                    if used else "#263238", clip_on=True)
+            width_pt = (b - a) / 3600 / h_per_pt
+            for txt in (f"{r['speed_rpm']:.0f} rpm: {r.get('status') or '-'}", f"{r['speed_rpm']:.0f}"):
+                if 0.55 * 7 * len(txt) + 4 <= width_pt:  # the label fits inside its bar, else a shorter one or none
+                    a2.text((0.5 * (a + b) - t_ref) / 3600, 0.5, txt, ha="center", va="center", fontsize=7,
+                            color="white" if used else "#263238", clip_on=True)
+                    break
         a2.set_ylim(0, 1)
         a2.set_yticks([])
         a2.grid(False)
@@ -429,13 +486,13 @@ def timeline(states, alarms, events, rows, t0, t1, t_ref) -> bytes:
         handles += [Patch(color=PIECE_SPIRAL, label="spiral fitted"), Patch(color="#1565c0", label="straight return"),
                     Patch(color="#b0bec5", label="no spiral")]
         fig.legend(handles=handles, loc="outside lower center", ncol=6)
-        return png(fig)
+        return fig
 
 
 # --------------------------------------------------------------------------- stability chart
 
 
-def stability(chart, mechanism, rated_rpm, h_line, points, ranges, title) -> bytes:
+def stability(chart, mechanism, rated_rpm, h_line, points, ranges, title, *, ax=None, fig=None):
     """Threshold h*(W) of the identified mechanism (thermal mode 0 solid, higher dashed),
     the estimated heat ratio h(W) = p W^(k+1) / q with its band, the operating points
     (one per analysed piece), the unstable speed ranges and the rated speed.
@@ -454,7 +511,7 @@ def stability(chart, mechanism, rated_rpm, h_line, points, ranges, title) -> byt
     D = np.sign(np.asarray(chart.omega_rad_s[i_m]))
     gov = chart.governing(mechanism)
     with plt.rc_context(RC):
-        fig, ax = plt.subplots(figsize=(10.5, 4.8), constrained_layout=True)
+        fig, ax = _single(plt, fig, ax, (10.5, 4.8))
         for j in range(H.shape[1] - 1, -1, -1):
             ax.plot(rpm, H[:, j], color="#1f3b73", lw=2.2 if j == 0 else 1.0, ls="-" if j == 0 else "--",
                     alpha=1 if j == 0 else 0.6, zorder=3 if j == 0 else 2)
@@ -503,10 +560,10 @@ def stability(chart, mechanism, rated_rpm, h_line, points, ranges, title) -> byt
                     Patch(facecolor="#d0021b", alpha=0.15, label="unstable speed range"),
                     Line2D([], [], color="none", label="(+) forward / (−) backward at threshold")]
         fig.legend(handles=handles, loc="outside lower center", ncol=4)
-        return png(fig)
+        return fig
 
 
-def whatif_chart(baseline, studies, rated_rpm, title) -> bytes:
+def whatif_chart(baseline, studies, rated_rpm, title, *, ax=None, fig=None):
     """Threshold h* and heat ratio h before (black) and after each modification (colours).
 
     baseline : dict with speeds_rpm, h_star, h; studies : list of (name, chart dict)
@@ -518,7 +575,7 @@ def whatif_chart(baseline, studies, rated_rpm, title) -> bytes:
         return np.array([np.nan if v is None else v for v in x], float)
 
     with plt.rc_context(RC):
-        fig, ax = plt.subplots(figsize=(10.5, 4.2), constrained_layout=True)
+        fig, ax = _single(plt, fig, ax, (10.5, 4.2))
         r = arr(baseline["speeds_rpm"])
         ax.plot(r, arr(baseline["h_star"]), color="black", lw=3.6, alpha=0.55, label="h* as built")
         ax.plot(r, arr(baseline["h"]), color="black", lw=1.2, ls="--", label="h as built")
@@ -543,17 +600,11 @@ def whatif_chart(baseline, studies, rated_rpm, title) -> bytes:
         handles, labels = ax.get_legend_handles_labels()
         handles.append(Line2D([], [], color="none", label="spirals grow where h (dashed) lies above h* (solid)"))
         fig.legend(handles=handles, loc="outside lower center", ncol=4)
-        return png(fig)
+        return fig
 
 
-def campbell(campbell_result, rated_rpm, title) -> bytes:
-    """The Campbell diagram of model.plots.plot_campbell, as PNG bytes."""
-    import tempfile
-    from pathlib import Path
-
+def campbell(campbell_result, rated_rpm, title, *, fig=None):
+    """The Campbell diagram of :func:`model.plots.plot_campbell` (a Figure)."""
     from model.plots import plot_campbell
 
-    with tempfile.TemporaryDirectory() as d:
-        p = Path(d) / "campbell.png"
-        plot_campbell(campbell_result, p, rated_rpm=rated_rpm, title=title)
-        return p.read_bytes()
+    return plot_campbell(campbell_result, rated_rpm=rated_rpm, title=title, fig=fig)
