@@ -40,6 +40,9 @@ def save_figure(fig, path) -> Path:
     return path
 
 
+_save = save_figure  # the older private name (monitor/cli/limit.py on main uses it)
+
+
 def _mark_positions(x, y, n=10):
     """Indices along a line at about every 1/n of the x axis where y is finite."""
     ok = np.isfinite(y)
