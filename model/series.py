@@ -1,0 +1,255 @@
+"""Power series of the reduced thermal operator E(lam) about one point, from one LU.
+
+E(lam) = S H(lam) K_R T with H(lam) = A(lam)^-1, A(lam) = lam^2 M + lam (D + W G) + K
+(THEORY.md section 6). About lam0, with d = lam - lam0, A = A0 + d A1 + d^2 M
+(A1 = 2 lam0 M + D + W G), so Y(d) = H(lam) K_R T = sum_j d^j Y_j with
+
+    A0 Y_0 = K_R T,   A0 Y_j = -(A1 Y_{j-1} + M Y_{j-2})
+
+and E_j = S Y_j. The coefficient after the last right solve comes from the left solution
+U0 = A0^-T S^T at no extra factorisation: E_{J+1} = -U0^T (A1 Y_J + M Y_{J-1}), the exact
+projected residual of the series truncated after Y_J. The series converges for |d| below
+the distance r from lam0 to the nearest rotor eigenvalue; :func:`tail_estimate` estimates
+the truncation error from the ratios of the last coefficients (root test), so callers can
+tell when one expansion serves and when to re-expand or use the exact solver.
+
+One expansion costs one banded LU and ``order + 1`` banded solves with 2m right-hand
+sides (2m = twice the number of hot spots), against one LU and one solve per evaluation
+for the exact reduced solver.
+"""
+
+from __future__ import annotations
+
+import weakref
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.interpolate import PchipInterpolator
+from scipy.linalg import lapack
+
+from .errors import SolverError
+from .system import RotorSystem
+
+_OPS: "weakref.WeakKeyDictionary[RotorSystem, _Operators]" = weakref.WeakKeyDictionary()
+
+
+class _Operators:
+    """Per-system band and CSR storage (permuted DOFs) of M, C0, G, K0 and the tables.
+
+    Tables are interpolated with the same rule as :class:`model.system.SpeedTable`
+    (PCHIP inside, linear for two points, held outside), vectorised over speeds.
+    """
+
+    def __init__(self, system: RotorSystem):
+        n = self.n = system.n
+        mats = {"M": system.M, "C0": system.C0, "G": system.G, "K0": system.K0}
+        pattern = sum(abs(m) for m in mats.values()) + abs(system.K_R)
+        rc = []
+        for t in system.tables:
+            r, c = np.repeat(t.dofs, len(t.dofs)), np.tile(t.dofs, len(t.dofs))
+            rc.append((r, c))
+            pattern = pattern + sp.csr_matrix((np.ones(len(r)), (r, c)), shape=(n, n))
+        pc = sp.coo_matrix(pattern + pattern.T)
+        perm, bw = _band_order(system, pc)
+        self.perm, self.kl, self.ku = perm, bw, bw
+        inv = np.empty_like(perm)
+        inv[perm] = np.arange(n)
+        pat = sp.csr_matrix((np.ones(pc.nnz), (inv[pc.row], inv[pc.col])), shape=(n, n))
+        pat.sum_duplicates()
+        pat.sort_indices()
+        nnz = pat.nnz
+        indptr2 = np.concatenate([pat.indptr[:-1] * 2, [2 * nnz]])
+        idx2 = np.empty(2 * nnz, pat.indices.dtype)
+        order = np.empty(2 * nnz, np.int64)
+        for r in range(n):  # row r of [A1 | A2]: A1's columns, then A2's shifted by n
+            a, b = pat.indptr[r], pat.indptr[r + 1]
+            idx2[2 * a : a + b], order[2 * a : a + b] = pat.indices[a:b], np.arange(a, b)
+            idx2[a + b : 2 * b], order[a + b : 2 * b] = pat.indices[a:b] + n, np.arange(a, b) + nnz
+        self._pair_order = order
+        self._pair = sp.csr_matrix((np.zeros(2 * nnz, complex), idx2, indptr2), shape=(n, 2 * n))
+        self._prepared = {}
+        rows = np.repeat(np.arange(n), np.diff(pat.indptr))
+        keys = rows.astype(np.int64) * n + pat.indices
+        nb = 2 * bw + bw + 1  # LAPACK band storage with room for the LU fill-in
+
+        def csr_pos(r, c):
+            return np.searchsorted(keys, inv[r].astype(np.int64) * n + inv[c])
+
+        def band_pos(r, c):
+            i, j = inv[r], inv[c]
+            return np.ravel_multi_index((2 * bw + i - j, j), (nb, n))
+
+        self.data, self.bands = {}, {}
+        for name, m in mats.items():
+            mc = sp.coo_matrix(m)
+            d = np.zeros(len(keys), complex)
+            np.add.at(d, csr_pos(mc.row, mc.col), mc.data)
+            self.data[name] = d
+            ab = np.zeros(nb * n, complex)
+            np.add.at(ab, band_pos(mc.row, mc.col), mc.data)
+            self.bands[name] = ab.reshape(nb, n)
+        self.table_pos = [csr_pos(r, c) for r, c in rc]
+        self.band_pos = [band_pos(r, c) for r, c in rc]
+        self._interp = []
+        for t in system.tables:
+            stack = np.stack([a for a in (t.K, t.C, t.M) if a is not None], axis=1)
+            pchip = PchipInterpolator(t.speeds, stack, axis=0) if len(t.speeds) > 2 else None
+            self._interp.append((t.speeds, stack, pchip))
+
+    def pair(self, d1, d2):
+        """The CSR operator [A1 | A2] (n, 2n) with data ``d1``, ``d2`` on the pattern (reused)."""
+        self._pair.data = np.concatenate([d1, d2])[self._pair_order]
+        return self._pair
+
+    def prepare(self, B, S):
+        """Permuted B, S's nonzero columns and block, S^T (contiguous), cached per (B, S)."""
+        key = (id(B), id(S))
+        hit = self._prepared.get(key)
+        if hit is None or hit[0] is not B or hit[1] is not S:
+            Sp = np.asarray(S, complex)[:, self.perm]
+            cols = np.flatnonzero(np.any(Sp != 0, axis=0))
+            val = (np.asarray(B, complex)[self.perm], cols, Sp[:, cols], np.ascontiguousarray(Sp.T))
+            hit = (B, S, val)
+            self._prepared = {key: hit}
+        return hit[2]
+
+    def table_values(self, speeds):
+        """Per table an array (ns, 2 or 3, nd, nd) of (K, C[, M]) blocks at ``speeds``."""
+        out = []
+        for s, stack, pchip in self._interp:
+            if len(s) == 1:
+                out.append(np.broadcast_to(stack[0], (len(speeds),) + stack.shape[1:]))
+                continue
+            w = np.clip(speeds, s[0], s[-1])
+            if len(s) == 2:
+                t = ((w - s[0]) / (s[1] - s[0]))[:, None, None, None]
+                out.append((1 - t) * stack[0] + t * stack[1])
+                continue
+            v = pchip(w)
+            i = np.searchsorted(s, w)
+            hit = (i < len(s)) & (s[np.minimum(i, len(s) - 1)] == w)
+            v[hit] = stack[i[hit]]
+            out.append(v)
+        return out
+
+
+def _band_order(system: RotorSystem, pattern):
+    """DOF order with the narrowest band among RCM and "attach" (cached per system).
+
+    "attach" keeps the shaft DOFs in node order and puts each other DOF (pedestals)
+    right after the highest shaft DOF it couples to: a pedestal then widens the band
+    by its own DOFs only, where RCM on the whole pattern often does worse.
+    """
+    n, nr = system.n, system.rotor_dofs or system.n
+    key = np.arange(n, dtype=float)
+    off = pattern.row >= nr
+    for i in np.unique(pattern.row[off]):
+        nb = pattern.col[(pattern.row == i) & (pattern.col < nr)]
+        if len(nb):
+            key[i] = nb.max() + 0.5
+    cands = [np.argsort(key, kind="stable"), system.band_layout()[0]]
+    best = None
+    for perm in cands:
+        inv = np.empty_like(perm)
+        inv[perm] = np.arange(n)
+        bw = int(np.max(np.abs(inv[pattern.row] - inv[pattern.col]), initial=0))
+        if best is None or bw < best[1]:
+            best = (np.asarray(perm), bw)
+    return best
+
+
+def operators(system: RotorSystem) -> _Operators:
+    ops = _OPS.get(system)
+    if ops is None:
+        ops = _OPS[system] = _Operators(system)
+    return ops
+
+
+@dataclass
+class Series:
+    """E(lam0 + d) ~ sum_j d^j E[j] (j = 0 .. order), E[j] of shape (2m, 2m)."""
+
+    lam0: complex
+    E: np.ndarray
+
+    def __call__(self, lam):
+        """(E(lam), E'(lam)) for a scalar or an array of lam (then stacked on axis 0)."""
+        d = np.asarray(lam) - self.lam0
+        J = len(self.E) - 1
+        E = np.zeros(d.shape + self.E.shape[1:], complex) + self.E[J]
+        dE = np.zeros_like(E)
+        dd = d[..., None, None]
+        for j in range(J - 1, -1, -1):  # Horner for E and its derivative
+            dE = dE * dd + E
+            E = E * dd + self.E[j]
+        return E, dE
+
+
+def tail_estimate(coef, lam0, lam):
+    """Estimated truncation error of series, relative to |E_0|, and the ratio |d| / r.
+
+    ``coef`` (P, J+1, 2m, 2m) are the coefficients of P series about ``lam0`` (P,),
+    evaluated at ``lam`` (P,). r, the convergence radius, is estimated from the larger
+    of the last two coefficient ratios (root test); the tail is the geometric sum of
+    the omitted terms, inf where |d| / r >= 0.5 (the series is not trusted there).
+    """
+    nrm = np.linalg.norm(coef, axis=(2, 3))
+    d = np.abs(np.asarray(lam) - np.asarray(lam0))
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        inv_r = np.maximum(nrm[:, -1] / nrm[:, -2], nrm[:, -2] / nrm[:, -3])
+        rho = d * inv_r
+        tail = nrm[:, -1] * d ** (nrm.shape[1] - 1) * rho / (1 - rho) / nrm[:, 0]
+    ok = np.isfinite(rho) & (rho < 0.5) & np.isfinite(tail)
+    return np.where(ok, tail, np.inf), rho
+
+
+def expand(ops: _Operators, speed: float, lam0: complex, B, S, order: int = 4, tables=None) -> Series:
+    """Series of E(lam) about ``lam0`` at spin speed ``speed`` (rad/s), ``order`` >= 2.
+
+    ``B`` = K_R T (n, 2m) and ``S`` (2m, n) in the natural DOF order; ``tables`` are the
+    table blocks at ``speed`` from :meth:`_Operators.table_values` (one row each), or
+    None to interpolate them here.
+
+    Raises
+    ------
+    SolverError
+        When A(lam0) is singular (a rotor eigenvalue exactly at lam0).
+    """
+    Bp, cols, Sc, SpT = ops.prepare(B, S)
+    if tables is None:
+        tables = [v[0] for v in ops.table_values(np.array([speed]))]
+    b = ops.bands
+    l2 = lam0 * lam0
+    ab = l2 * b["M"] + lam0 * b["C0"] + (lam0 * speed) * b["G"] + b["K0"]
+    dM = ops.data["M"].copy()
+    dC = ops.data["C0"] + speed * ops.data["G"]
+    for v, bpos, cpos in zip(tables, ops.band_pos, ops.table_pos):
+        Cb = v[1].ravel()
+        dC[cpos] += Cb
+        add = lam0 * Cb + v[0].ravel()
+        if len(v) > 2:
+            Mb = v[2].ravel()
+            dM[cpos] += Mb
+            add = add + l2 * Mb
+        ab.flat[bpos] += add
+    lub, piv, info = lapack.zgbtrf(ab, ops.kl, ops.ku)
+    if info > 0:
+        raise SolverError(f"dynamic stiffness is singular at lambda={lam0:.6g} 1/s, W={speed:.6g} rad/s")
+    op = ops.pair(2 * lam0 * dM + dC, dM)  # [A1 | M] @ [Y_j; Y_j-1] = A1 Y_j + M Y_j-1
+
+    def solve(rhs, trans=0):
+        x, inf = lapack.zgbtrs(lub, ops.kl, ops.ku, rhs, piv, trans=trans)
+        if inf != 0:
+            raise SolverError(f"banded solve failed (info={inf}) at lambda={lam0}")
+        return x
+
+    Y = [solve(Bp)]
+    prev = np.zeros_like(Y[0])
+    for _ in range(1, order):
+        Y.append(-solve(op @ np.concatenate([Y[-1], prev])))
+        prev = Y[-2]
+    U0 = solve(SpT, trans=1)
+    E = [Sc @ y[cols] for y in Y]
+    E.append(-(U0.T @ (op @ np.concatenate([Y[-1], Y[-2]]))))
+    return Series(complex(lam0), np.array(E))
