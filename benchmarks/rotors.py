@@ -32,14 +32,19 @@ def generator_like(n_nodes=100):
               "cxx": np.full(7, k * 2e-4), "cyy": np.full(7, k * 3e-4)}
         return Bearing(tag, node(x), speeds, co, Pedestal(3000, 3000, 1.5 * k, 3 * k, 2e5, 2e5))
 
+    # seats of two elements at least, so that coarse meshes keep both hot spots
+    i1 = node(8.3)
+    i2 = max(node(8.5), i1 + 2)
+    i3 = max(node(8.6), i2)
+    i4 = max(node(8.8), i3 + 2)
     rotor = Rotor(
         "generator_like",
         tuple(z),
         tuple(segs),
         (Disk(node(8.9), 300.0, 8.0, 15.0),),
         (brg("DE", 0.8, 1.5e9), brg("NDE", 7.2, 1.2e9), brg("END", 9.8, 4e8)),
-        (HotSpotSeat("SR1", float(z[node(8.3)]), float(z[node(8.5)]), 0.35, 12e-6),
-         HotSpotSeat("SR2", float(z[node(8.6)]), float(z[node(8.8)]), 0.35, 12e-6)),
+        (HotSpotSeat("SR1", float(z[i1]), float(z[i2]), 0.35, 12e-6),
+         HotSpotSeat("SR2", float(z[i3]), float(z[i4]), 0.35, 12e-6)),
         rated_speed=377.0,
     )
     return assemble(rotor)
