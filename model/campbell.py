@@ -19,6 +19,7 @@ import scipy.sparse.linalg as spla
 from scipy.optimize import linear_sum_assignment
 
 from .errors import ModelError, SolverError
+from .series import BandedA, operators
 from .system import RotorSystem, equilibrate
 from .system import _readonly as _ro
 
@@ -123,7 +124,7 @@ def _dense_eigs(system, speed):
 
 
 def _sparse_eigs(system, speed, k, dyn=None):
-    dyn = dyn or system.dynamic_stiffness(speed)
+    dyn = dyn or BandedA(operators(system), speed)
     n = system.n
     sigma = 0.0
     try:
@@ -175,8 +176,8 @@ def _refine(dyn, lam, x, tol=1e-8, maxit=10):
     return lam, x, -1
 
 
-def _projected_eigs(system, speed, k, basis):
-    dyn = system.dynamic_stiffness(speed)
+def _projected_eigs(system, speed, k, basis, dyn=None):
+    dyn = dyn or BandedA(operators(system), speed)
     V = basis
     Mr = V.T @ dyn.mass_apply(V).real
     Cr = V.T @ dyn.damping_apply(V).real
@@ -192,7 +193,7 @@ def _projected_eigs(system, speed, k, basis):
     osc = osc[np.argsort(w[osc].imag)][:k]
     lams, vecs, its = [], [], []
     for i in osc:
-        lam, x, it = _refine(dyn, w[i], V @ y[:nb, i])
+        lam, x, it = _refine(dyn, w[i], V @ y[:nb, i], tol=1e-6)  # error ~ (1e-6)^2 |lam|
         lams.append(lam), vecs.append(x), its.append(it)
     lams = np.array(lams)
     if len(lams) > 1:
@@ -203,7 +204,8 @@ def _projected_eigs(system, speed, k, basis):
     return lams, np.array(vecs).T, max(its)
 
 
-def modes(system: RotorSystem, speed: float, n_modes: int = 12, method: str = "auto", basis=None) -> Modes:
+def modes(system: RotorSystem, speed: float, n_modes: int = 12, method: str = "auto", basis=None,
+          dynamic=None) -> Modes:
     """Lowest ``n_modes`` underdamped modes at spin speed ``speed`` (rad/s).
 
     ``method``: "dense" (all eigenvalues of the 2n first-order pencil), "sparse"
@@ -213,7 +215,8 @@ def modes(system: RotorSystem, speed: float, n_modes: int = 12, method: str = "a
     undamped modes, then every eigenpair refined by Newton's method on the full
     banded problem to 1e-12; falls back to "sparse" if refinement is ambiguous), or
     "auto" (dense below 60 DOFs, else projected). Modes with a damping ratio of 0.99
-    or more count as overdamped and are not reported.
+    or more count as overdamped and are not reported. ``dynamic``: a prebuilt
+    :class:`model.series.BandedA` at ``speed`` (campbell_diagram passes one).
     """
     if not np.isfinite(speed) or speed < 0:
         raise ModelError(f"speed={speed} rad/s must be finite and >= 0")
@@ -225,7 +228,7 @@ def modes(system: RotorSystem, speed: float, n_modes: int = 12, method: str = "a
     if method == "projected":
         if basis is None:
             basis = modal_basis(system, speed, max(3 * n_modes, n_modes + 20))
-        out = _projected_eigs(system, speed, n_modes, basis)
+        out = _projected_eigs(system, speed, n_modes, basis, dynamic)
         if out is None or len(out[0]) < n_modes:
             method, diag = "sparse", {"fallback": "projected refinement ambiguous"}
         else:
@@ -237,7 +240,7 @@ def modes(system: RotorSystem, speed: float, n_modes: int = 12, method: str = "a
     elif method == "sparse":
         k = 2 * n_modes + 8
         while True:
-            lam, vec = _sparse_eigs(system, speed, k)
+            lam, vec = _sparse_eigs(system, speed, k, dynamic)
             wd = np.sort(lam[_oscillatory(lam)].imag)
             if len(wd) >= n_modes and wd[n_modes - 1] <= 0.5 * np.abs(lam).max() or k >= 2 * system.n - 2:
                 break
@@ -401,8 +404,11 @@ def campbell_diagram(
     if method in ("auto", "projected") and (method == "projected" or system.n >= 60):
         basis = basis0 = modal_basis(system, float(np.median(speeds)), nm + 8)
     mlist = []
+    ops = operators(system)
+    tables = ops.table_values(speeds)
     for i, W in enumerate(speeds):
-        mlist.append(modes(system, W, nm, method, basis=basis))
+        dyn = BandedA(ops, W, [t[i] for t in tables])
+        mlist.append(modes(system, W, nm, method, basis=basis, dynamic=dyn))
         if basis is not None:  # continuation: add the modes just found to the basis
             X = mlist[-1].shapes.T
             basis = np.linalg.qr(np.hstack([basis0, X.real, X.imag]))[0]

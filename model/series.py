@@ -55,26 +55,23 @@ class _Operators:
         self.perm, self.kl, self.ku = perm, bw, bw
         inv = np.empty_like(perm)
         inv[perm] = np.arange(n)
-        pat = sp.csr_matrix((np.ones(pc.nnz), (inv[pc.row], inv[pc.col])), shape=(n, n))
-        pat.sum_duplicates()
-        pat.sort_indices()
-        nnz = pat.nnz
-        indptr2 = np.concatenate([pat.indptr[:-1] * 2, [2 * nnz]])
-        idx2 = np.empty(2 * nnz, pat.indices.dtype)
-        order = np.empty(2 * nnz, np.int64)
-        for r in range(n):  # row r of [A1 | A2]: A1's columns, then A2's shifted by n
-            a, b = pat.indptr[r], pat.indptr[r + 1]
-            idx2[2 * a : a + b], order[2 * a : a + b] = pat.indices[a:b], np.arange(a, b)
-            idx2[a + b : 2 * b], order[a + b : 2 * b] = pat.indices[a:b] + n, np.arange(a, b) + nnz
-        self._pair_order = order
-        self._pair = sp.csr_matrix((np.zeros(2 * nnz, complex), idx2, indptr2), shape=(n, 2 * n))
+        # one sparsity pattern, in the natural order (data arrays live here) and permuted
+        nat = sp.csr_matrix((np.ones(pc.nnz), (pc.row, pc.col)), shape=(n, n))
+        nat.sum_duplicates()
+        nat.sort_indices()
+        rows = np.repeat(np.arange(n), np.diff(nat.indptr))
+        keys = rows.astype(np.int64) * n + nat.indices
+        pkeys = inv[rows].astype(np.int64) * n + inv[nat.indices]
+        self.to_perm = np.argsort(pkeys)
+        pk = pkeys[self.to_perm]
+        pindptr = np.searchsorted(pk // n, np.arange(n + 1))
+        self._pattern = {"natural": (nat.indices, nat.indptr), "permuted": ((pk % n).astype(nat.indices.dtype), pindptr)}
+        self._pairs = {k: _pair_pattern(*v, n) for k, v in self._pattern.items()}
         self._prepared = {}
-        rows = np.repeat(np.arange(n), np.diff(pat.indptr))
-        keys = rows.astype(np.int64) * n + pat.indices
         nb = 2 * bw + bw + 1  # LAPACK band storage with room for the LU fill-in
 
         def csr_pos(r, c):
-            return np.searchsorted(keys, inv[r].astype(np.int64) * n + inv[c])
+            return np.searchsorted(keys, r.astype(np.int64) * n + c)
 
         def band_pos(r, c):
             i, j = inv[r], inv[c]
@@ -83,10 +80,10 @@ class _Operators:
         self.data, self.bands = {}, {}
         for name, m in mats.items():
             mc = sp.coo_matrix(m)
-            d = np.zeros(len(keys), complex)
+            d = np.zeros(len(keys))
             np.add.at(d, csr_pos(mc.row, mc.col), mc.data)
             self.data[name] = d
-            ab = np.zeros(nb * n, complex)
+            ab = np.zeros(nb * n)
             np.add.at(ab, band_pos(mc.row, mc.col), mc.data)
             self.bands[name] = ab.reshape(nb, n)
         self.table_pos = [csr_pos(r, c) for r, c in rc]
@@ -97,10 +94,19 @@ class _Operators:
             pchip = PchipInterpolator(t.speeds, stack, axis=0) if len(t.speeds) > 2 else None
             self._interp.append((t.speeds, stack, pchip))
 
-    def pair(self, d1, d2):
-        """The CSR operator [A1 | A2] (n, 2n) with data ``d1``, ``d2`` on the pattern (reused)."""
-        self._pair.data = np.concatenate([d1, d2])[self._pair_order]
-        return self._pair
+    def csr(self, data, order="natural"):
+        """A real CSR matrix with ``data`` (natural pattern order) in the natural or permuted DOF order."""
+        idx, ptr = self._pattern[order]
+        if order == "permuted":
+            data = data[self.to_perm]
+        return sp.csr_matrix((data, idx, ptr), shape=(self.n, self.n))
+
+    def pair(self, d1, d2, order="natural"):
+        """The real CSR operator [A1 | A2] (n, 2n) from natural-order data ``d1``, ``d2``."""
+        idx, ptr, gather = self._pairs[order]
+        if order == "permuted":
+            d1, d2 = d1[self.to_perm], d2[self.to_perm]
+        return sp.csr_matrix((np.concatenate([d1, d2])[gather], idx, ptr), shape=(self.n, 2 * self.n))
 
     def prepare(self, B, S):
         """Permuted B, S's nonzero columns and block, S^T (contiguous), cached per (B, S)."""
@@ -132,6 +138,18 @@ class _Operators:
             v[hit] = stack[i[hit]]
             out.append(v)
         return out
+
+
+def _pair_pattern(indices, indptr, n):
+    """Pattern of [A1 | A2] for A1, A2 on one CSR pattern, and the gather of their data."""
+    nnz = len(indices)
+    idx2 = np.empty(2 * nnz, indices.dtype)
+    gather = np.empty(2 * nnz, np.int64)
+    for r in range(n):  # row r: A1's columns, then A2's shifted by n
+        a, b = indptr[r], indptr[r + 1]
+        idx2[2 * a : a + b], gather[2 * a : a + b] = indices[a:b], np.arange(a, b)
+        idx2[a + b : 2 * b], gather[a + b : 2 * b] = indices[a:b] + n, np.arange(a, b) + nnz
+    return idx2, np.asarray(indptr) * 2, gather
 
 
 def _band_order(system: RotorSystem, pattern):
@@ -204,6 +222,104 @@ def tail_estimate(coef, lam0, lam):
     return np.where(ok, tail, np.inf), rho
 
 
+class BandedA:
+    """A(lam) = lam^2 M + lam (D(W) + W G) + K(W) at one speed: banded LU per lam, real CSR products.
+
+    The same interface as :class:`model.system.BandedDynamicStiffness` (``factor``,
+    ``solve``, ``mass_apply``, ``damping_apply``, ``stiffness_apply``,
+    ``derivative_apply``), built from the per-system :class:`_Operators` with plain array
+    arithmetic, on the narrower of the RCM and "attach" DOF orders.
+    """
+
+    def __init__(self, ops: _Operators, speed: float, tables=None):
+        self.ops, self.speed = ops, float(speed)
+        if tables is None:
+            tables = [v[0] for v in ops.table_values(np.array([speed]))]
+        b = ops.bands
+        bM, bC, bK = b["M"].copy(), b["C0"] + speed * b["G"], b["K0"].copy()
+        dM, dC, dK = ops.data["M"].copy(), ops.data["C0"] + speed * ops.data["G"], ops.data["K0"].copy()
+        for v, bpos, cpos in zip(tables, ops.band_pos, ops.table_pos):
+            Kb, Cb = v[0].ravel(), v[1].ravel()
+            bK.flat[bpos] += Kb
+            bC.flat[bpos] += Cb
+            dK[cpos] += Kb
+            dC[cpos] += Cb
+            if len(v) > 2:
+                bM.flat[bpos] += v[2].ravel()
+                dM[cpos] += v[2].ravel()
+        self.bands = (bM, bC, bK)
+        self.data = {"M": dM, "C": dC, "K": dK}
+        self._ops: dict = {}
+        self._lu: dict = {}
+
+    def factor(self, lam: complex):
+        """(lub, piv) of A(lam) in the permuted order, cached for the last few lam."""
+        key = complex(lam)
+        lu = self._lu.get(key)
+        if lu is None:
+            bM, bC, bK = self.bands
+            lub, piv, info = lapack.zgbtrf((lam * lam) * bM + lam * bC + bK, self.ops.kl, self.ops.ku)
+            if info > 0:
+                raise SolverError(
+                    f"dynamic stiffness is singular at lambda={lam:.6g} 1/s, W={self.speed:.6g} rad/s: "
+                    "a rotor eigenvalue sits exactly there"
+                )
+            if len(self._lu) > 8:
+                self._lu.clear()
+            lu = self._lu[key] = (lub, piv)
+        return lu
+
+    def solve_permuted(self, lam, rhs, trans=0):
+        lub, piv = self.factor(lam)
+        x, info = lapack.zgbtrs(lub, self.ops.kl, self.ops.ku, rhs, piv, trans=trans)
+        if info != 0:
+            raise SolverError(f"banded solve failed (info={info}) at lambda={lam}, W={self.speed:.6g} rad/s")
+        return x
+
+    def solve(self, lam: complex, rhs, trans: int = 0):
+        """x = A(lam)^-1 rhs (trans=0) or A(lam)^-T rhs (trans=1); rhs (n,) or (n, k)."""
+        perm = self.ops.perm
+        x = self.solve_permuted(lam, np.asarray(rhs, complex)[perm], trans)
+        out = np.empty_like(x)
+        out[perm] = x
+        return out
+
+    def _apply(self, name, x):
+        op = self._ops.get(name)
+        if op is None:
+            op = self._ops[name] = self.ops.csr(self.data[name])
+        x = np.asarray(x)
+        if not np.iscomplexobj(x):
+            return op @ x
+        flat = x.ndim == 1
+        y = (op @ np.ascontiguousarray(x.reshape(len(x), -1)).view(float)).view(complex)
+        return y[:, 0] if flat else y
+
+    def mass_apply(self, x):
+        """M(W) x."""
+        return self._apply("M", x)
+
+    def damping_apply(self, x):
+        """(D(W) + W G) x."""
+        return self._apply("C", x)
+
+    def stiffness_apply(self, x):
+        """K(W) x."""
+        return self._apply("K", x)
+
+    def derivative_apply(self, lam: complex, x):
+        """A'(lam) x = (2 lam M + D + W G) x = [D + W G | M] [x; 2 lam x]."""
+        op = self._ops.get("pair")
+        if op is None:
+            op = self._ops["pair"] = self.ops.pair(self.data["C"], self.data["M"])
+        x = np.asarray(x, complex)
+        flat = x.ndim == 1
+        x = x.reshape(len(x), -1)
+        z = np.concatenate([x, (2 * lam) * x])
+        y = (op @ z.view(float)).view(complex)
+        return y[:, 0] if flat else y
+
+
 def expand(ops: _Operators, speed: float, lam0: complex, B, S, order: int = 4, tables=None) -> Series:
     """Series of E(lam) about ``lam0`` at spin speed ``speed`` (rad/s), ``order`` >= 2.
 
@@ -217,39 +333,29 @@ def expand(ops: _Operators, speed: float, lam0: complex, B, S, order: int = 4, t
         When A(lam0) is singular (a rotor eigenvalue exactly at lam0).
     """
     Bp, cols, Sc, SpT = ops.prepare(B, S)
-    if tables is None:
-        tables = [v[0] for v in ops.table_values(np.array([speed]))]
-    b = ops.bands
-    l2 = lam0 * lam0
-    ab = l2 * b["M"] + lam0 * b["C0"] + (lam0 * speed) * b["G"] + b["K0"]
-    dM = ops.data["M"].copy()
-    dC = ops.data["C0"] + speed * ops.data["G"]
-    for v, bpos, cpos in zip(tables, ops.band_pos, ops.table_pos):
-        Cb = v[1].ravel()
-        dC[cpos] += Cb
-        add = lam0 * Cb + v[0].ravel()
-        if len(v) > 2:
-            Mb = v[2].ravel()
-            dM[cpos] += Mb
-            add = add + l2 * Mb
-        ab.flat[bpos] += add
-    lub, piv, info = lapack.zgbtrf(ab, ops.kl, ops.ku)
-    if info > 0:
-        raise SolverError(f"dynamic stiffness is singular at lambda={lam0:.6g} 1/s, W={speed:.6g} rad/s")
-    op = ops.pair(2 * lam0 * dM + dC, dM)  # [A1 | M] @ [Y_j; Y_j-1] = A1 Y_j + M Y_j-1
+    A = BandedA(ops, speed, tables)
+    A.factor(lam0)
+    # A1 Y_j + M Y_j-1 = (D + W G) Y_j + M (2 lam0 Y_j + Y_j-1): the real operator [D + W G | M]
+    # on complex columns seen as pairs of real ones
+    op = ops.pair(A.data["C"], A.data["M"], "permuted")
+    n, m2 = Bp.shape
+
+    z = np.empty((2 * n, m2), complex)
+
+    def step(y, prev):
+        z[:n] = y
+        z[n:] = 2 * lam0 * y + prev
+        return (op @ z.view(float)).view(complex)
 
     def solve(rhs, trans=0):
-        x, inf = lapack.zgbtrs(lub, ops.kl, ops.ku, rhs, piv, trans=trans)
-        if inf != 0:
-            raise SolverError(f"banded solve failed (info={inf}) at lambda={lam0}")
-        return x
+        return A.solve_permuted(lam0, rhs, trans)
 
     Y = [solve(Bp)]
     prev = np.zeros_like(Y[0])
     for _ in range(1, order):
-        Y.append(-solve(op @ np.concatenate([Y[-1], prev])))
+        Y.append(-solve(step(Y[-1], prev)))
         prev = Y[-2]
     U0 = solve(SpT, trans=1)
     E = [Sc @ y[cols] for y in Y]
-    E.append(-(U0.T @ (op @ np.concatenate([Y[-1], Y[-2]]))))
+    E.append(-(U0.T @ step(Y[-1], Y[-2])))
     return Series(complex(lam0), np.array(E))
