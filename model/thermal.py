@@ -40,6 +40,21 @@ MECHANISMS = {"displacement": 0, "velocity": 1, "acceleration": 2}
 _ALIASES = {"a": "displacement", "b": "velocity", "c": "acceleration"}
 
 
+DIRECTION_RTOL = 1e-10  # |omega| <= DIRECTION_RTOL max(1, W): no rotation, direction "none"
+
+
+def spiral_direction(omega: float, speed: float) -> str:
+    """"forward" (omega > 0), "backward" (omega < 0) or "none" when the spiral does not turn.
+
+    "none" when |omega| <= 1e-10 max(1, W) (rad/s): zero to round-off, as at p = 0 where
+    omega = 0 exactly (a period above 2 pi / (1e-10 W), 5 years at 3600 rpm). The one rule
+    for the thermal modes, the CLI and docs/cli.md.
+    """
+    if abs(omega) <= DIRECTION_RTOL * max(1.0, abs(speed)):
+        return "none"
+    return "forward" if omega > 0 else "backward"
+
+
 def mechanism_order(mechanism: str) -> int:
     """k = 0, 1, 2 for displacement, velocity, acceleration (also 'a', 'b', 'c')."""
     m = _ALIASES.get(mechanism, mechanism)
@@ -115,7 +130,8 @@ class ThermalModes:
     period_s : ndarray (m,)
         2 pi / |omega| (inf when omega = 0).
     direction : tuple of str
-        "forward", "backward", or "none" when |omega| <= 1e-12 W (round-off).
+        "forward", "backward", or "none" when |omega| <= 1e-10 max(1, W) (round-off;
+        :func:`spiral_direction`).
     hotspot_shape : ndarray complex (m, 2 * n_hot)
         x_T,HS of each mode (h, v per hot spot), normalised to unit norm with its
         largest entry real.
@@ -244,9 +260,7 @@ def _finish(system, speed, lam, xT, x_rotor, inputs, diagnostics):
         alpha_per_s=_ro(lam.real),
         omega_rad_s=_ro(omega),
         period_s=_ro(period),
-        direction=tuple(
-            "none" if abs(o) <= 1e-12 * max(1.0, speed) else "forward" if o > 0 else "backward" for o in omega
-        ),
+        direction=tuple(spiral_direction(o, speed) for o in omega),
         hotspot_shape=_ro(np.array(shapes)),
         probe_phasors=_ro(ph),
         hotspots=tuple(h.hotspot for h in inputs),

@@ -309,3 +309,37 @@ def test_tg1180_longer_span_removes_the_spiral(machines):
     ch = stability_chart(mod, np.array([3000.0]) * RPM, ("velocity",), q=1e-3)
     h, _, _ = governing(ch, "velocity")
     assert not h[0] < H_1180                    # no spiral at 3000 rpm with the same heat ratio
+
+
+def test_eig_h_at_keeps_p_and_q_fixed(capsys):
+    """`model eig --h H --h-at RPM`: one brush (p, q fixed), so h ~ n^2 for velocity heat input."""
+    import json
+
+    from monitor.cli import main
+
+    assert main(["model", "eig", "tg450", "--h", "6.64", "--h-at", "3600", "--speeds", "3200,3600", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["h_at_rpm"] == 3600 and out["h"] == 6.64
+    hs = [r["h"] for r in out["results"]]
+    assert hs == pytest.approx([6.64 * (3200 / 3600) ** 2, 6.64], rel=1e-12)
+    s = load_machine("tg450")
+    W0 = 3600 * RPM
+    p = shared_heat_ratio(s, W0, "velocity", 6.64)[0].p  # p at the reference speed
+    for r in out["results"]:
+        W = r["speed_rad_s"]
+        inputs = shared_heat_ratio(s, W, "velocity", r["h"])
+        assert all(i.p == pytest.approx(p, rel=1e-12) for i in inputs)
+        tm = thermal_modes(s, W, inputs)
+        assert [m["alpha_per_s"] for m in r["modes"]] == pytest.approx(list(tm.alpha_per_s), rel=1e-9)
+
+
+def test_tg1180_one_brush_cannot_explain_all_three_observations(machines):
+    """With p, q fixed (h ~ n^2) no single p gives the three observations on this tg1180;
+    with h held across speed h = 1.22 does (docs/tg450.md says which)."""
+    rpm = np.array([2350.0, 3000.0, 3200.0])
+    h, _, _ = governing(stability_chart(machines["tg1180"], rpm * RPM, ("velocity",), q=1e-3), "velocity")
+    scale = (rpm / 3000.0) ** 2  # h(n) = h_3000 (n / 3000)^2
+    lo = max(h[0] / scale[0], h[1] / scale[1])  # unstable at 2350 and 3000 rpm
+    hi = h[2] / scale[2]                          # stable at 3200 rpm
+    assert lo > hi                                # empty: no single p
+    assert max(h[0], h[1]) < H_1180 < h[2]        # constant h: 1.22 fits

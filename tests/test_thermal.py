@@ -206,3 +206,14 @@ def test_bad_heat_inputs_are_named(jeff):
         shared_heat_ratio(system, 100.0, "heat", 1.0)
     with pytest.raises(ModelError, match="speed=0"):
         thermal_modes(system, 0.0, shared_heat_ratio(system, 100.0, "velocity", 1.0))
+
+
+def test_one_direction_rule():
+    from model.thermal import DIRECTION_RTOL, spiral_direction
+
+    W = 377.0
+    assert spiral_direction(0.0, W) == "none"
+    assert spiral_direction(0.5 * DIRECTION_RTOL * W, W) == "none"
+    assert spiral_direction(2 * DIRECTION_RTOL * W, W) == "forward"
+    assert spiral_direction(-2 * DIRECTION_RTOL * W, W) == "backward"
+    assert spiral_direction(-0.5 * DIRECTION_RTOL, 0.1) == "none"  # max(1, W) below 1 rad/s

@@ -623,8 +623,12 @@ def _eig_args(p):
                    help="heat-input mechanism: displacement (h = pW/q), velocity (h = pW^2/q) or "
                    "acceleration (h = pW^3/q) (default velocity)")
     p.add_argument("--h", type=_float_type("heat ratio", ge=0), default=1.0, metavar="H",
-                   help="dimensionless heat ratio h >= 0 shared by the hot spots, held at every speed "
-                   "(p = h q / W^(k+1)); h = 0 gives exactly -q + iW (default 1.0)")
+                   help="dimensionless heat ratio h >= 0 shared by the hot spots; held at every speed "
+                   "(p = h q / W^(k+1) changes with speed) unless --h-at is given; h = 0 gives exactly "
+                   "-q + iW (default 1.0)")
+    p.add_argument("--h-at", dest="h_at", type=_float_type("--h-at speed (rpm)", gt=0), default=None,
+                   metavar="RPM", help="h is the heat ratio at RPM: p and q stay fixed (one brush), so at "
+                   "speed n the heat ratio is h (n / RPM)^(k+1) (k = 0, 1, 2 by mechanism)")
     add_q_option(p)
     add_hotspots_option(p)
     p.add_argument("--method", choices=("auto", "reduced", "dense"), default="auto",
@@ -635,9 +639,11 @@ def _eig_args(p):
     add_json_option(p)
 
 
-def _turns(tm, i) -> bool:
-    """False when the spiral rate is zero to round-off (|omega| <= 1e-10 W): no direction."""
-    return abs(tm.omega_rad_s[i]) > 1e-10 * tm.speed_rad_s
+def _h_at(args, rpm: float) -> float:
+    """Heat ratio at ``rpm``: --h, or with --h-at the h of fixed p and q, h (rpm / h_at)^(k+1)."""
+    if args.h_at is None:
+        return args.h
+    return args.h * (rpm / args.h_at) ** (model.MECHANISMS[args.mechanism] + 1)
 
 
 def _probe_pattern(tm, i) -> dict:
@@ -680,7 +686,7 @@ def cmd_model_eig(args) -> int:
     with Progress(f"{PROG} model eig {system.name}") as prog:
         for i, r in enumerate(rpm):
             W = r * RPM
-            inputs = model.shared_heat_ratio(system, W, args.mechanism, args.h, args.q, names)
+            inputs = model.shared_heat_ratio(system, W, args.mechanism, _h_at(args, r), args.q, names)
             method = "reduced" if args.method == "auto" else args.method
             try:
                 tm = model.thermal_modes(system, W, inputs, method=method)
@@ -700,9 +706,10 @@ def cmd_model_eig(args) -> int:
         for tm, method in zip(results, methods):
             d = tm.to_dict()
             d["method"] = method
+            d["h"] = _h_at(args, tm.speed_rad_s / RPM)
             for i, m in enumerate(d["modes"]):
                 m["period_min"] = None if m["period_s"] is None else m["period_s"] / 60.0
-                if not _turns(tm, i):
+                if m["direction"] == "none":
                     m["direction"] = None  # no rotation (e.g. h = 0)
                 m["probe_pattern"] = _probe_pattern(tm, i)
             res.append(d)
@@ -715,6 +722,7 @@ def cmd_model_eig(args) -> int:
                 "mechanism": args.mechanism,
                 "heat_ratio": MECHANISM_LABELS[args.mechanism],
                 "h": args.h,
+                "h_at_rpm": args.h_at,
                 "q_per_s": args.q,
                 "method": args.method,
                 "hotspots": names,
@@ -725,19 +733,21 @@ def cmd_model_eig(args) -> int:
         return 0
     out = [
         f"{system.name}: thermal modes, {args.mechanism} heat input, h = {MECHANISM_LABELS[args.mechanism]} = "
-        f"{args.h:g}, q = {args.q:g} 1/s, hot spots {', '.join(names)} ({'/'.join(sorted(set(methods)))} solver)",
+        f"{args.h:g}" + ("" if args.h_at is None else f" at {args.h_at:g} rpm (p, q fixed)")
+        + f", q = {args.q:g} 1/s, hot spots {', '.join(names)} ({'/'.join(sorted(set(methods)))} solver)",
         "alpha > 0: growing spiral; omega = nu - W > 0: forward (phase lag decreasing with time)",
     ]
     for tm in results:
         r = tm.speed_rad_s / RPM
         out.append("")
-        out.append(f"{r:g} rpm (W = {tm.speed_rad_s:.6g} rad/s)" + ("  <- rated" if rated and abs(r - rated) < 1e-9 else ""))
+        out.append(f"{r:g} rpm (W = {tm.speed_rad_s:.6g} rad/s)" + ("" if args.h_at is None else f", h = {_h_at(args, r):.4g}")
+                   + ("  <- rated" if rated and abs(r - rated) < 1e-9 else ""))
         rows = []
         for i in range(len(tm.eigenvalues)):
             per = tm.period_s[i] / 60.0
             rows.append([i, f"{tm.alpha_per_s[i]:+.4e}", f"{tm.omega_rad_s[i]:+.4e}",
                          f"{per:.4g}" if math.isfinite(per) else "inf",
-                         tm.direction[i] if _turns(tm, i) else "none",
+                         tm.direction[i],
                          "growing" if tm.alpha_per_s[i] > 0 else "decaying"])
         out.append(_table(["mode", "alpha (1/s)", "omega (rad/s)", "period (min)", "direction", "trend"], rows,
                           "rrrrll"))
