@@ -6,9 +6,20 @@ from 0 to 10000 rpm. ROSS 2.3.0 runs in its own virtual environment
 dependency of spiralwatch) through ross_campbell_worker.py. Both sides use one BLAS
 thread. We ask ROSS for 12 frequencies (``run_campbell(..., frequencies=12)``), which
 keeps the 8 lowest lateral modes among its axial and torsional ones, and spiralwatch
-for 8 modes (it tracks 12). Target: >= 20x faster with the same frequencies.
+for 8 modes (it tracks 12). Target: >= 20x faster (aim 50x) with the same frequencies
+(8 lowest lateral, relative difference <= 5e-3 at every speed).
 
-    python benchmarks/bench_campbell.py [--repeat 3] [--json] [--skip-ross]
+The table lists per speed where the two interpolate the bearing and seal tables the
+same way and where not: inside the tables spiralwatch uses PCHIP and ROSS its cubic
+spline (they differ between table points); outside the tables (below 4000 rpm here) ROSS
+extrapolates its spline and spiralwatch holds the end values, on purpose, so the models
+differ there and the frequencies are listed but not held to 5e-3.
+
+Without ROSS (``--skip-ross``, or when its venv cannot be installed) the ratio is taken
+against the ROSS run saved in benchmarks/ross_campbell_baseline.json (``--save-baseline``
+writes it), and the output says so: that ratio mixes two runs and two machine loads.
+
+    python benchmarks/bench_campbell.py [--repeat 3] [--json] [--skip-ross] [--save-baseline]
 """
 
 import argparse
@@ -21,7 +32,8 @@ from pathlib import Path
 ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
 ap.add_argument("--repeat", type=int, default=3, help="best of N (default 3)")
 ap.add_argument("--json", action="store_true", help="print one JSON object")
-ap.add_argument("--skip-ross", action="store_true", help="only time spiralwatch")
+ap.add_argument("--skip-ross", action="store_true", help="do not run ROSS; compare with the saved baseline")
+ap.add_argument("--save-baseline", action="store_true", help="save this ROSS run as the baseline")
 opts = ap.parse_args()
 for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ[var] = "1"
@@ -35,6 +47,7 @@ from model import load_machine  # noqa: E402
 from model.campbell import campbell_diagram  # noqa: E402
 
 ROTOR = HERE.parent / "tests" / "data" / "compressor.ross.toml"
+BASELINE = HERE / "ross_campbell_baseline.json"
 RPM = np.linspace(0.0, 10000.0, 21)
 system = load_machine(ROTOR)
 times = []
@@ -44,33 +57,58 @@ for _ in range(opts.repeat):
     times.append(time.perf_counter() - t)
 out = {"rotor": ROTOR.name, "n_speeds": len(RPM), "spiralwatch_seconds": min(times),
        "spiralwatch_method": ours.diagnostics.get("method")}
+ross = None
 if not opts.skip_ross:
     from ross_env import run_ross_worker
 
-    ross = run_ross_worker(HERE / "ross_campbell_worker.py",
-                           [str(ROTOR), "--speeds-rpm-min", "0", "--speeds-rpm-max", "10000", "--n", str(len(RPM)),
-                            "--repeat", str(opts.repeat), "--frequencies", "12", "--threads", "1"])
+    try:
+        ross = run_ross_worker(HERE / "ross_campbell_worker.py",
+                               [str(ROTOR), "--speeds-rpm-min", "0", "--speeds-rpm-max", "10000", "--n", str(len(RPM)),
+                                "--repeat", str(opts.repeat), "--frequencies", "12", "--threads", "1"])
+        out["ross_source"] = "measured in this run"
+        if opts.save_baseline:
+            BASELINE.write_text(json.dumps({k: ross[k] for k in ("ross_version", "seconds", "speeds_rpm", "modal_wd_rad_s")},
+                                           indent=1) + "\n")
+    except RuntimeError as err:  # ROSS cannot be installed or run here
+        out["ross_error"] = str(err).splitlines()[0]
+if ross is None and BASELINE.exists():
+    ross = json.loads(BASELINE.read_text())
+    out["ross_source"] = f"saved baseline {BASELINE.name} (another run, another machine load)"
+if ross is not None:
     out["ross_seconds"] = ross["seconds"]
     out["ross_version"] = ross["ross_version"]
     out["ratio"] = ross["seconds"] / out["spiralwatch_seconds"]
-    # same frequencies: ROSS's lateral modes (run_modal, ascending) against ours sorted,
-    # where the bearing and seal tables are defined (4000-10000 rpm): outside them ROSS
-    # extrapolates its splines and spiralwatch holds the end values, on purpose
-    rel = []
+    lo = max(float(t.speeds[0]) for t in system.tables) * 30 / np.pi
+    hi = min(float(t.speeds[-1]) for t in system.tables) * 30 / np.pi
+    rows = []
     for s, r in enumerate(ross["modal_wd_rad_s"]):
-        if RPM[s] < 4000 or not len(r):
-            continue
         mine = np.sort(ours.wd_rad_s[s][np.isfinite(ours.wd_rad_s[s])])[:8]
         ref = np.sort(np.asarray(r, float))[: len(mine)]
-        rel.append(float(np.max(np.abs(mine / ref - 1))))
-    out["max_rel_freq_diff"] = max(rel)
-    out["speeds_compared"] = len(rel)
+        inside = lo - 1e-6 <= RPM[s] <= hi + 1e-6
+        rows.append({"rpm": float(RPM[s]), "inside_tables": bool(inside),
+                     "max_rel_freq_diff": float(np.max(np.abs(mine / ref - 1))) if len(ref) else None,
+                     "interpolation": "PCHIP vs ROSS spline" if inside else "held vs ROSS spline extrapolated"})
+    out["table_range_rpm"] = [lo, hi]
+    out["speeds"] = rows
+    inside = [r["max_rel_freq_diff"] for r in rows if r["inside_tables"] and r["max_rel_freq_diff"] is not None]
+    out["max_rel_freq_diff"] = max(inside)
+    out["speeds_compared"] = len(inside)
+    out["agree_5e-3"] = bool(out["max_rel_freq_diff"] <= 5e-3)
 if opts.json:
     print(json.dumps(out))
 else:
     print(f"compressor, {len(RPM)} speeds: spiralwatch {out['spiralwatch_seconds']:.3f} s "
           f"({out['spiralwatch_method']})")
+    if "ross_error" in out:
+        print(f"ROSS could not run here: {out['ross_error']}")
     if "ross_seconds" in out:
-        print(f"ROSS {out['ross_version']} run_campbell: {out['ross_seconds']:.2f} s -> ratio {out['ratio']:.1f}x; "
-              f"max relative difference of the 8 lowest frequencies {out['max_rel_freq_diff']:.1e} "
-              f"at the {out['speeds_compared']} speeds inside the bearing tables (4000-10000 rpm)")
+        print(f"ROSS {out['ross_version']} run_campbell: {out['ross_seconds']:.2f} s ({out['ross_source']}) "
+              f"-> ratio {out['ratio']:.1f}x")
+        print(f"  rpm    8 lowest lateral: max |f/f_ROSS - 1|   bearing/seal tables ({out['table_range_rpm'][0]:.0f}-"
+              f"{out['table_range_rpm'][1]:.0f} rpm)")
+        for r in out["speeds"]:
+            d = "-" if r["max_rel_freq_diff"] is None else f"{r['max_rel_freq_diff']:.1e}"
+            print(f"  {r['rpm']:5.0f}  {d:>8s}{'  ' if r['inside_tables'] else ' *'}                  "
+                  f"{'inside' if r['inside_tables'] else 'outside'}: {r['interpolation']}")
+        print(f"  inside the tables: max {out['max_rel_freq_diff']:.1e} at {out['speeds_compared']} speeds "
+              f"({'within' if out['agree_5e-3'] else 'NOT within'} 5e-3); * = models differ on purpose")

@@ -303,3 +303,12 @@ def test_speed_survey_recording():
     assert d["identifiable"] and ans["mechanism"] == "velocity" and ans["direction"] == "forward"
     speeds = {round(o["speed_rpm"]) for o in d["diagnosis"]["observations"]}
     assert {3200, 3500, 3600} <= speeds
+
+
+def test_no_probe_in_the_model_is_named_not_one_probe(demo):
+    o, _ = observe(demo, ["SR1", "SR2"], "velocity", 12.0, 1e-3, 3600, probes=["NDE X", "NDE Y"])
+    o = replace(o, probes=("brg7 X", "brg7 Y"))  # the recording's names, none in demo_sr
+    d = diagnose(demo, [o])
+    assert not d.identifiable
+    assert "no probe of the recording (brg7 X, brg7 Y) is in the machine model" in d.reason
+    assert "one probe only" not in d.reason

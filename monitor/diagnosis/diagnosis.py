@@ -961,6 +961,14 @@ def _evaluate(cand: Candidate, seg_models, obs_list, hot_index, probe_names, st:
     return loglik, fits, ev, q, qf, p, pf, tuple(h_seg)
 
 
+def _probe_shortage(n_probes: int, unknown) -> str:
+    """Why the probe-pattern test is void: one probe, or none of the recording's in the model."""
+    if n_probes == 0:
+        named = f" ({', '.join(unknown)})" if unknown else ""
+        return f"no probe of the recording{named} is in the machine model"
+    return "one probe only"
+
+
 def _none_loglik(obs_list, pattern_counts, st: DiagnosisSettings):
     extra = 0
     for o in obs_list:
@@ -1117,8 +1125,8 @@ def diagnose(
                        f"({top_f + (' / ' + top_m if top_m else '')} {top_p:.2f}"
                        + "".join(f"; {x}" for x in rivals[:5]) + ")")
         if n_probes <= 1:
-            reasons.append("one probe only: the probe-pattern test is void, so locations with the same direction "
-                           "and growth cannot be told apart")
+            reasons.append(f"{_probe_shortage(n_probes, unknown)}: the probe-pattern test is void, so locations "
+                           "with the same direction and growth cannot be told apart")
         if len(speeds) == 1:
             reasons.append("one speed only: every candidate with the right direction and growth fits its "
                            "(alpha, omega) exactly (two numbers, two unknowns q and h)")
@@ -1131,8 +1139,8 @@ def diagnose(
                   f"(runner-up {families[1][0] + (' / ' + families[1][1] if families[1][1] else '')} "
                   f"{second_p:.2f})" if len(families) > 1 else f"{top_f} / {top_m}")
         if n_probes <= 1:
-            notes.append("one probe only: the probe-pattern test is void; the verdict rests on direction, growth"
-                         " and cross-speed consistency")
+            notes.append(f"{_probe_shortage(n_probes, unknown)}: the probe-pattern test is void; the verdict rests "
+                         "on direction, growth and cross-speed consistency")
     winner = None
     if top_f != NONE:
         winner = max((r for r in ranked if r.candidate is not None and r.candidate.family == top_f
