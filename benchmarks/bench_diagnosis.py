@@ -127,7 +127,7 @@ def _threshold_scale(system, W, mech, names):
         G = g[names[0]]
     else:  # group: the quasi-static mode with the largest Re G
         from model.thermal import ReducedProblem
-        from monitor.diagnosis.diagnosis import _quasi_static_gains
+        from monitor.diagnosis.likelihood import _quasi_static_gains
 
         E0 = ReducedProblem(system, W, names).E(1j * W, derivative=False)[0]
         Gs, _ = _quasi_static_gains(E0, W, model.MECHANISMS[mech])

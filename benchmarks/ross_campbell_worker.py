@@ -45,7 +45,7 @@ What ROSS 2.3.0 does (read from the installed ross/rotor_assembly.py, ross/resul
   pointed at stderr for the whole run and the JSON goes to the original stdout.
 
 Output keys: ross_version, rotor, n_speeds, speeds_rpm, speeds_rad_s, seconds (best of
-repeat, after the warm-up), seconds_all, warmup_seconds, blas_threads, campbell_params,
+repeat, after the warm-up), seconds_all, cpu_seconds (best CPU time), warmup_seconds, blas_threads, campbell_params,
 wd_rad_s, log_dec, damping_ratio, whirl, mode_type (per Campbell column), and unless
 --no-modal: modal_wd_rad_s (lateral modes of rotor.run_modal(speed), ascending),
 modal_damping_ratio, modal_whirl, modal_params, modal_seconds; warnings (unique
@@ -158,7 +158,7 @@ def main(argv=None) -> dict:
             warmup_seconds = time.perf_counter() - t0
         note(ws)
 
-    times, load_times, camp = [], [], None
+    times, cpu_times, load_times, camp = [], [], [], None
     for _ in range(a.repeat):
         t0 = time.perf_counter()
         with warnings.catch_warnings(record=True) as ws:
@@ -168,9 +168,10 @@ def main(argv=None) -> dict:
         note(ws)
         with warnings.catch_warnings(record=True) as ws:
             warnings.simplefilter("default")
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             camp = rotor.run_campbell(speeds, frequencies=a.frequencies)
             times.append(time.perf_counter() - t0)
+            cpu_times.append(time.process_time() - c0)
         note(ws)
 
     mode_type = [
@@ -188,6 +189,7 @@ def main(argv=None) -> dict:
         "speeds_rad_s": [float(s) for s in speeds],
         "seconds": min(times),
         "seconds_all": times,
+        "cpu_seconds": min(cpu_times),
         "repeat": a.repeat,
         "warmup_seconds": warmup_seconds,
         "blas_threads": BLAS_THREADS,
