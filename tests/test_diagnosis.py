@@ -312,3 +312,16 @@ def test_no_probe_in_the_model_is_named_not_one_probe(demo):
     assert not d.identifiable
     assert "no probe of the recording (brg7 X, brg7 Y) is in the machine model" in d.reason
     assert "one probe only" not in d.reason
+
+
+def test_none_of_these_does_not_win_over_a_candidate_passing_all_its_tests(demo):
+    obs = [observe(demo, ["SR1", "SR2"], "velocity", 12.0, 1e-3, rpm, rng=np.random.default_rng(i))[0]
+           for i, rpm in enumerate((3200, 3400, 3600))]
+    d = diagnose(demo, obs, prior={"none": 1e30}, summarize=False)  # a prior that makes "none" most probable
+    none = next(r for r in d.ranking if r.candidate is None)
+    clean = [r for r in d.ranking if r.candidate is not None and r.failed == 0 and r.passed > 0]
+    assert clean and none.probability > max(r.probability for r in clean)
+    assert d.families[0][0] != NONE
+    assert (d.families[0][0], d.families[0][1]) in {(r.candidate.family, r.candidate.mechanism) for r in clean}
+    assert "for every candidate" not in d.reason
+    assert any("is not the verdict" in n for n in d.notes)

@@ -200,6 +200,16 @@ def diagnose(
         key = (NONE, None) if r.candidate is None else (r.candidate.family, r.candidate.mechanism)
         fam_prob[key] = fam_prob.get(key, 0.0) + r.probability
     families = tuple(sorted(((f, m, pr) for (f, m), pr in fam_prob.items()), key=lambda t: -t[2]))
+    # "none of these" is the catch-all for data no candidate explains: it cannot win over a
+    # candidate that passes every one of its tests (it then ranks after those candidates)
+    clean = [r for r in ranked if r.candidate is not None and r.failed == 0 and r.passed > 0]
+    if families[0][0] == NONE and clean:
+        ok = {(r.candidate.family, r.candidate.mechanism) for r in clean}
+        first = tuple(f for f in families if (f[0], f[1]) in ok)
+        families = first + tuple(f for f in families if f not in first)
+        best = clean[0]
+        notes.append(f"'none of these' (p {fam_prob[(NONE, None)]:.2f}) is not the verdict: {best.label} passes "
+                     f"all its {best.passed} tests")
 
     # verdict
     top_f, top_m, top_p = families[0]
