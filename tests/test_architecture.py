@@ -18,7 +18,6 @@ PARTS = ("io", "tracking", "diagnosis", "sinks", "apps", "cli")
 #: shrink, and goes when its module is split (docs/architecture.md, "Size")
 KNOWN_LARGE = {
     "monitor.tracking.tracker": (2263, "issue 12: the tracker as a pipeline of stages"),
-    "monitor.apps.daemon.core": (948, "issue 13: the daemon"),
 }
 MAX_LINES = 850  # "about 800" (issue 11): a module a newcomer reads in one sitting
 

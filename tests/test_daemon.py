@@ -289,7 +289,15 @@ def test_docs_example_config_is_complete_and_valid(tmp_path):
     assert set(data["daemon"]) == {"checkpoint_dir", "checkpoint_interval_s", "flush_interval_s", "replay_on_start",
                                    "log_level"}
     assert set(data["sinks"]["mcap"]) == set(dconfig.McapConfig.__dataclass_fields__)
-    assert set(data["sources"]["opcua"][0]) - {"probe"} == set(dconfig.OpcuaConfig.__dataclass_fields__) - {"probes"}
+    # the secrets and files are shown commented out (they must exist to parse)
+    files = {"certificate", "private_key", "server_certificate", "username", "password"}
+    assert set(data["sources"]["opcua"][0]) - {"probe"} == set(dconfig.OpcuaConfig.__dataclass_fields__) - {
+        "probes"} - files
+    assert set(data["sources"]["tcp"]) == set(dconfig.TcpConfig.__dataclass_fields__) - {"token", "tls_cert",
+                                                                                         "tls_key"}
+    text = _docs_example()
+    for key in (*files - {"password"}, "password_file", "token_file", "tls_cert", "tls_key"):
+        assert f"# {key} = " in text, key
 
 
 @pytest.mark.parametrize("patch, match", [
@@ -344,7 +352,7 @@ def test_token_bucket_and_rate_limited_reject_log(caplog):
 
 
 def test_opcua_pairing_rule():
-    from monitor.apps.daemon.sources import _Pairer
+    from monitor.apps.daemon.opcua import _Pairer
 
     p = _Pairer("M", "X", tolerance=0.0, timeout=5.0)
     assert p.add("amplitude", 100.0, 10.0, "good", now=0.0, speed=None) == []
@@ -410,7 +418,7 @@ def test_every_reject_reason_is_counted(tmp_path):
         ([1, 2], "not an object"), (s(machine=...), "missing field"), (s(machine=7), "wrong type"),
         (s(machine="TG9"), "unknown machine"), (s(t=...), "missing field"), (s(t=True), "wrong type"),
         (s(t="yesterday"), "bad time"), (s(t=float("nan")), "nan"), (s(t=1e300), "time out of range"),
-        (s(t=10.0), "time out of range"), (s(t=time.time() + 1e5), "time in future"), (s(probe=...), "missing field"),
+        (s(t=10.0), "time out of range"), (s(t=time.time() + 1e5), "future"), (s(probe=...), "missing field"),
         (s(probe=5), "wrong type"), (s(probe="NDE X"), "unknown probe"), (s(amplitude_um_pp="12"), "wrong type"),
         (s(amplitude_um_pp=None), "wrong type"), (s(speed_rpm=...), "missing field"),
         (s(amplitude_um_pp=float("inf")), "nan"), (s(amplitude_um_pp=10 ** 400), "nan"),
@@ -446,37 +454,38 @@ def test_machine_flood_limit(tmp_path):
     assert sum(ok) == 20 and d.rejected["flood"] == 80
 
 
-def test_metrics_text_format_and_http_routes():
-    from monitor.apps.daemon.health import HttpServer, Metrics
+def test_metrics_are_prometheus_text_and_http_routes_need_the_token(tmp_path):
+    from monitor.apps.daemon.health import HttpServer
 
-    m = Metrics()
-    c = m.counter("x_total", "things", ("reason",))
-    c.inc(('say "hi"\n',), 3)
-    m.gauge("g", "a gauge").set((), 1.5)
-    s = m.summary("lag_seconds", "lag", window=10)
-    for v in range(20):
-        s.observe(float(v))
-    text = m.render()
-    assert 'x_total{reason="say \\"hi\\"\\n"} 3' in text and "# TYPE g gauge" in text
-    parsed = parse_metrics(text)
-    assert metric_value(parsed, "x_total", reason='say "hi"\n') == 3
-    assert metric_value(parsed, "lag_seconds", quantile="0.5") == 14.0  # last 10: 10..19
-    assert metric_value(parsed, "lag_seconds_count") == 20
+    d = _daemon_for_process(tmp_path)
+    t = time.time() - 1000.0
+    for i in range(20):
+        d.process({"machine": "TG1", "t": t + i, "probe": "DE X", "amplitude_um_pp": 1.0, "phase_lag_deg": float(i),
+                   "speed_rpm": 1.0}, "test")
+    d.reject('say "hi"\n', "test")
+    parsed = parse_metrics(d.render_metrics().decode())
+    assert metric_value(parsed, "spiralwatch_samples_accepted_total", machine="TG1") == 20
+    assert metric_value(parsed, "spiralwatch_samples_rejected_total", reason='say "hi"\n') == 1  # escaped
+    assert metric_value(parsed, "spiralwatch_lag_seconds_count") == 20
+    assert 989.0 < metric_value(parsed, "spiralwatch_lag_seconds", quantile="0.5") < 992.0  # lags 981..1000 s
+    assert metric_value(parsed, "process_resident_memory_bytes") > 1e6  # prometheus_client's process collector
 
-    async def run():
-        srv = HttpServer("127.0.0.1", 0, lambda: (False, {"why": "test"}), m.render)
+    async def run(token):
+        srv = HttpServer("127.0.0.1", 0, lambda: ("unhealthy", {"why": "test"}), d.render_metrics, token=token)
         await srv.start()
         try:
-            r = await asyncio.to_thread(lambda: [http_get("127.0.0.1", srv.port, p) for p in
-                                                 ("/metrics", "/healthz", "/nope")])
+            return await asyncio.to_thread(lambda: [http_get("127.0.0.1", srv.port, p, token=tk) for p, tk in
+                                                    (("/metrics", token), ("/healthz", token), ("/nope", token),
+                                                     ("/metrics", None), ("/metrics", "wrong"))])
         finally:
             await srv.close()
-        return r
 
-    (s1, b1), (s2, b2), (s3, _) = asyncio.run(run())
-    assert s1 == 200 and "x_total" in b1
+    (s1, b1), (s2, b2), (s3, _), (s4, b4), (s5, _) = asyncio.run(run("s3cret"))
+    assert s1 == 200 and "spiralwatch_samples_accepted_total" in b1
     assert s2 == 503 and json.loads(b2) == {"status": "unhealthy", "why": "test"}
-    assert s3 == 404
+    assert s3 == 404 and s4 == 401 and s5 == 401 and "s3cret" not in b4
+    (s1, _), *_ = asyncio.run(run(None))
+    assert s1 == 200  # no token configured: open (on loopback)
 
 
 def test_atomic_json_write_leaves_old_or_new(tmp_path):
@@ -814,7 +823,7 @@ tracker_class = "test_daemon:FakeTracker"
     assert rej["flood"] >= 3000 and rej["flood"] + rej["duplicate"] == 5999 + 1  # + the stateful duplicate
     for reason in ("invalid json", "wrong type", "nan", "amplitude too large", "speed too large",
                    "phase out of range", "negative amplitude", "unknown machine", "unknown probe", "time backwards",
-                   "duplicate", "duplicate time", "time in future", "bad time", "line too long", "not an object",
+                   "duplicate", "duplicate time", "future", "bad time", "line too long", "not an object",
                    "unknown event kind"):
         assert rej.get(reason, 0) >= 1, (reason, rej)
     assert rej["invalid json"] >= 150  # random bytes and truncated JSON

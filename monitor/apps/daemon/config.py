@@ -24,7 +24,7 @@ class Limits:
 
     max_amplitude_um_pp: float = 10000.0
     max_speed_rpm: float = 100000.0
-    max_future_s: float = 300.0
+    max_future_s: float = 5.0  # a sample further ahead of the daemon's clock is "future"
     min_time_s: float = 946684800.0  # 2000-01-01: older sample times are "time out of range"
     max_line_bytes: int = 4096
     max_connections: int = 64
@@ -35,6 +35,10 @@ class Limits:
     queue_batches: int = 1024
     reject_log_interval_s: float = 10.0
     reject_log_burst: int = 5
+    time_alarm_rejects: int = 20  # this many time rejects of a machine ...
+    time_alarm_window_s: float = 60.0  # ... within this window raise a "data quality" alarm
+    restart_backoff_s: float = 1.0  # first delay before a failed source starts again (doubles, jittered)
+    restart_backoff_max_s: float = 60.0
 
 
 @dataclass(frozen=True)
@@ -53,6 +57,12 @@ class MachineConfig:
 class TcpConfig:
     host: str = "127.0.0.1"
     port: int = 7878
+    idle_timeout_s: float = 300.0
+    line_timeout_s: float = 30.0
+    max_connections_per_peer: int = 16
+    token: str | None = field(default=None, repr=False)  # from token_file / token_env; never shown
+    tls_cert: Path | None = None
+    tls_key: Path | None = None
 
 
 @dataclass(frozen=True)
@@ -75,6 +85,15 @@ class OpcuaConfig:
     reconnect_s: float = 5.0
     timeout_s: float = 4.0
     queue_size: int = 100  # monitored-item queue: updates kept between two publishes
+    reconnect_max_s: float = 60.0
+    security_policy: str = "None"  # None | Basic256Sha256 | Aes128Sha256RsaOaep | Aes256Sha256RsaPss
+    security_mode: str = "None"  # None | Sign | SignAndEncrypt
+    application_uri: str = "urn:spiralwatch:daemon"
+    certificate: Path | None = None
+    private_key: Path | None = None
+    server_certificate: Path | None = None
+    username: str | None = None
+    password: str | None = field(default=None, repr=False)  # from password_file / password_env
 
 
 @dataclass(frozen=True)
@@ -110,6 +129,7 @@ class RerunConfig:
 class HttpConfig:
     host: str = "127.0.0.1"
     port: int = 9108
+    token: str | None = field(default=None, repr=False)  # bearer token; never shown
 
 
 @dataclass(frozen=True)
@@ -215,6 +235,60 @@ def _host(d, where):
     return h
 
 
+def _existing(base: Path, text: str, where: str, key: str) -> Path:
+    p = _path(base, text)
+    if not p.is_file():
+        _fail(where, f"{key} = {text!r}: no such file ({p})")
+    return p
+
+
+def _secret(d, where: str, base: Path, what: str) -> str | None:
+    """A secret from ``<what>_file`` (its first line) or ``<what>_env`` (an environment
+    variable); None when neither is given. Errors name the file or variable, never the value."""
+    fk, ek = f"{what}_file", f"{what}_env"
+    f = _get(d, fk, where, "str", None)
+    e = _get(d, ek, where, "str", None)
+    if f is not None and e is not None:
+        _fail(where, f"give {fk} or {ek}, not both")
+    if f is not None:
+        p = _path(base, f)
+        try:
+            lines = p.read_text(encoding="utf-8").splitlines()
+        except (OSError, UnicodeDecodeError) as err:
+            _fail(where, f"{fk} = {f!r}: cannot read it ({getattr(err, 'strerror', None) or type(err).__name__})")
+        v = lines[0].strip() if lines else ""
+        if not v:
+            _fail(where, f"{fk} = {f!r}: the file is empty")
+        return v
+    if e is not None:
+        v = os.environ.get(e, "").strip()
+        if not v:
+            _fail(where, f"{ek} = {e!r}: the environment variable is not set or empty")
+        return v
+    return None
+
+
+_POLICIES = ("None", "Basic256Sha256", "Aes128Sha256RsaOaep", "Aes256Sha256RsaPss")
+
+
+def _opcua_security(o, w, base: Path) -> dict:
+    policy = _get(o, "security_policy", w, "str", "None", choices=_POLICIES)
+    mode = _get(o, "security_mode", w, "str", "None" if policy == "None" else "SignAndEncrypt",
+                choices=("None", "Sign", "SignAndEncrypt"))
+    if (policy == "None") != (mode == "None"):
+        _fail(w, f"security_policy = {policy!r} and security_mode = {mode!r}: both None, or neither")
+    files = {k: _get(o, k, w, "str", None) for k in ("certificate", "private_key", "server_certificate")}
+    if policy != "None" and (files["certificate"] is None or files["private_key"] is None):
+        _fail(w, f"security_policy = {policy!r} needs the client's certificate and private_key")
+    out = {k: None if v is None else _existing(base, v, w, k) for k, v in files.items()}
+    user = _get(o, "username", w, "str", None)
+    pw = _secret(o, w, base, "password")
+    if pw is not None and user is None:
+        _fail(w, "a password without a username")
+    return {"security_policy": policy, "security_mode": mode, "username": user, "password": pw,
+            "application_uri": _get(o, "application_uri", w, "str", "urn:spiralwatch:daemon"), **out}
+
+
 def _machine_probes(spec: str, base: Path, where: str):
     """(name, ProbeInfo tuple) of a machine file (shipped name or path)."""
     import model
@@ -296,9 +370,12 @@ def parse_config(data: dict, *, base: Path | str = ".", source: str = "<config>"
     for k, f in lfields.items():
         kind = "int" if f.type in ("int", int) else "float"
         lim[k] = _get(lm, k, w, kind, f.default, lo=0)
-    for k in ("max_line_bytes", "max_connections", "queue_batches"):
+    for k in ("max_line_bytes", "max_connections", "queue_batches", "time_alarm_rejects"):
         if lim[k] < 1:
             _fail(w, f"{k} = {lim[k]} must be >= 1")
+    for k in ("restart_backoff_s", "time_alarm_window_s"):
+        if not lim[k] > 0:
+            _fail(w, f"{k} = {lim[k]:g} must be > 0")
     limits = Limits(**lim)
 
     machines = [_parse_machine(m, i, base, src) for i, m in enumerate(_get(data, "machine", src, "tables", []))]
@@ -321,13 +398,26 @@ def parse_config(data: dict, *, base: Path | str = ".", source: str = "<config>"
     if "tcp" in srcs:
         w = f"{src}, [sources.tcp]"
         t = _get(srcs, "tcp", f"{src}, [sources]", "table")
-        _check_keys(t, w, {"host", "port"})
-        tcp = TcpConfig(host=_host(t, w), port=_port(t, w, 7878))
+        _check_keys(t, w, {"host", "port", "idle_timeout_s", "line_timeout_s", "max_connections_per_peer",
+                           "token_file", "token_env", "tls_cert", "tls_key"})
+        cert = _get(t, "tls_cert", w, "str", None)
+        key = _get(t, "tls_key", w, "str", None)
+        if (cert is None) != (key is None):
+            _fail(w, "give both tls_cert and tls_key (PEM files), or neither")
+        tcp = TcpConfig(host=_host(t, w), port=_port(t, w, 7878),
+                        idle_timeout_s=_get(t, "idle_timeout_s", w, "float", 300.0, gt=0),
+                        line_timeout_s=_get(t, "line_timeout_s", w, "float", 30.0, gt=0),
+                        max_connections_per_peer=_get(t, "max_connections_per_peer", w, "int", 16, lo=1),
+                        token=_secret(t, w, base, "token"),
+                        tls_cert=None if cert is None else _existing(base, cert, w, "tls_cert"),
+                        tls_key=None if key is None else _existing(base, key, w, "tls_key"))
     opcua = []
     for i, o in enumerate(_get(srcs, "opcua", f"{src}, [sources]", "tables", [])):
         w = f"{src}, [[sources.opcua]] #{i + 1}"
         _check_keys(o, w, {"url", "publishing_interval_ms", "pair_tolerance_s", "pair_timeout_s", "reconnect_s",
-                           "timeout_s", "queue_size", "probe"})
+                           "timeout_s", "queue_size", "probe", "reconnect_max_s", "security_policy", "security_mode",
+                           "application_uri", "certificate", "private_key", "server_certificate", "username",
+                           "password_file", "password_env"})
         url = _get(o, "url", w, "str")
         if not url.startswith("opc.tcp://"):
             _fail(w, f"url = {url!r} must start with opc.tcp://")
@@ -357,7 +447,8 @@ def parse_config(data: dict, *, base: Path | str = ".", source: str = "<config>"
             pair_timeout_s=_get(o, "pair_timeout_s", w, "float", 10.0, gt=0),
             reconnect_s=_get(o, "reconnect_s", w, "float", 5.0, gt=0),
             timeout_s=_get(o, "timeout_s", w, "float", 4.0, gt=0),
-            queue_size=_get(o, "queue_size", w, "int", 100, lo=1)))
+            queue_size=_get(o, "queue_size", w, "int", 100, lo=1),
+            reconnect_max_s=_get(o, "reconnect_max_s", w, "float", 60.0, gt=0), **_opcua_security(o, w, base)))
     tails = []
     for i, t in enumerate(_get(srcs, "tail", f"{src}, [sources]", "tables", [])):
         w = f"{src}, [[sources.tail]] #{i + 1}"
@@ -416,8 +507,8 @@ def parse_config(data: dict, *, base: Path | str = ".", source: str = "<config>"
     if "http" in sinks:
         w = f"{src}, [sinks.http]"
         s = _get(sinks, "http", f"{src}, [sinks]", "table")
-        _check_keys(s, w, {"host", "port"})
-        http = HttpConfig(host=_host(s, w), port=_port(s, w, 9108))
+        _check_keys(s, w, {"host", "port", "token_file", "token_env"})
+        http = HttpConfig(host=_host(s, w), port=_port(s, w, 9108), token=_secret(s, w, base, "token"))
     return DaemonConfig(source=src, machines=tuple(machines), checkpoint_dir=ck_dir, checkpoint_interval_s=ck_int,
                         flush_interval_s=fl_int, replay_on_start=replay, log_level=level, limits=limits, tcp=tcp,
                         opcua=tuple(opcua), tail=tuple(tails), mcap=mcap, rerun=rerun, alarms_path=alarms_path,

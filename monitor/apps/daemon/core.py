@@ -3,12 +3,12 @@
 One asyncio event loop runs everything (docs/daemon.md has the configuration and the
 operating rules)::
 
-    sources (TCP JSON lines, OPC UA, tailed CSV/MCAP)          monitor/apps/daemon/sources.py
+    sources (TCP JSON lines, OPC UA, tailed CSV/MCAP)   sources.py, tcp.py, opcua.py, tail.py
         -> submit(batch)  --bounded queue-->  consumer:
-             validate (reasons counted)  -> per-machine tracker (TrackerAdapter)
-                                         -> rolling MCAP per machine, rerun, alarms
-    timers: flush every flush_interval_s; checkpoint every checkpoint_interval_s
-    HTTP: /healthz, /metrics                                     monitor/apps/daemon/health.py
+             validate (reasons counted)  -> per-machine tracker (TrackerAdapter)   ingest.py
+                                         -> rolling MCAP per machine, rerun, alarms  outputs.py
+    timers: flush every flush_interval_s; checkpoint every checkpoint_interval_s  checkpoint.py
+    HTTP: /healthz, /metrics (aiohttp, prometheus_client)                          health.py
 
 Durability (what ``kill -9`` may cost): accepted samples reach the operating system when
 the MCAP sinks flush (every ``flush_interval_s``, closing the current chunk), so a kill
@@ -22,7 +22,9 @@ samples recorded after it from its own MCAP files, so the trackers continue exac
 if the daemon had processed every recorded sample without stopping.
 
 Single-threaded by design: no locks, a scrape of /metrics sees one consistent state, and
-a stalled loop shows as a failed health check.
+a stalled loop shows as a failed health check. The one exception is the periodic
+checkpoint, which encodes a machine's tracker in a worker thread while that machine's
+inputs wait (checkpoint.py).
 """
 
 from __future__ import annotations
@@ -36,26 +38,28 @@ import math
 import os
 import signal
 import time
-from datetime import datetime, timezone
 
 from monitor.apps.daemon.adapter import TrackerAdapter
 from monitor.apps.daemon.checkpoint import (
     CHECKPOINT_NAME,
-    CHECKPOINT_SCHEMA,
     RUNTIME_NAME,
+    Checkpointing,
     read_checkpoint,
-    write_bytes_atomic,
     write_json_atomic,
 )
 from monitor.apps.daemon.config import DaemonConfig, load_config, parse_config
 from monitor.apps.daemon.errors import DaemonConfigError, DaemonError
-from monitor.apps.daemon.health import HttpServer, Metrics, rss_bytes
+from monitor.apps.daemon.health import STATES, HttpServer, WindowSummary, health_report, make_registry
+from monitor.apps.daemon.ingest import REJECT_REASONS, Ingest
 from monitor.apps.daemon.machine import MachineRuntime
-from monitor.apps.daemon.outputs import RerunSink, RollingMcap, _finite
+from monitor.apps.daemon.opcua import OpcuaSource
+from monitor.apps.daemon.outputs import RerunSink, RollingMcap
 from monitor.apps.daemon.ratelimit import RejectLog
+from monitor.apps.daemon.tail import CsvTail, McapTail
+from monitor.apps.daemon.tcp import TcpSource
 from monitor.io.mcapfile import ReadCounter, iter_messages
 from monitor.io.recover import recover_mcap
-from monitor.io.records import EVENT_KINDS, QUALITY, TOPIC_EVENTS, TOPIC_VECTORS, Event, Sample
+from monitor.io.records import TOPIC_EVENTS, TOPIC_VECTORS
 from spiralwatch_errors import SpiralwatchError
 
 __all__ = ["Daemon", "DaemonConfig", "DaemonConfigError", "TrackerAdapter", "load_config", "parse_config",
@@ -63,84 +67,23 @@ __all__ = ["Daemon", "DaemonConfig", "DaemonConfigError", "TrackerAdapter", "loa
 
 log = logging.getLogger("spiralwatch.daemon")
 
-STATES = ("steady", "rotation suspected", "spiral confirmed")
 LOCK_NAME = "daemon.lock"
-_MIN_T = 0.0
-_MAX_T = 1.8e10  # MCAP log times: uint64 ns
-
-#: every reason a daemon counts a reject under (docs/daemon.md explains each)
-REJECT_REASONS = (
-    "invalid json", "not an object", "line too long", "missing field", "wrong type", "unknown machine",
-    "unknown probe", "bad time", "nan", "negative amplitude", "amplitude too large", "phase out of range",
-    "negative speed", "speed too large", "unknown quality", "time out of range", "time in future",
-    "time backwards", "duplicate", "duplicate time", "already recorded", "unknown event kind", "flood",
-    "overload", "unpaired", "bad status", "too many connections", "malformed row", "malformed message",
-)
 
 
-# =========================================================================== configuration
+def build_sources(daemon) -> list:
+    """The sources the configuration asks for (not started)."""
+    cfg = daemon.config
+    out = []
+    if cfg.tcp is not None:
+        out.append(TcpSource(daemon, cfg.tcp))
+    for i, o in enumerate(cfg.opcua):
+        out.append(OpcuaSource(daemon, o, i))
+    for t in cfg.tail:
+        out.append(McapTail(daemon, t) if t.format == "mcap" else CsvTail(daemon, t))
+    return out
 
 
-# =========================================================================== tracker adapter
-
-
-# =========================================================================== small parts
-
-
-def _parse_t(v):
-    """Seconds since the epoch from a number or an ISO 8601 string (naive = UTC)."""
-    if isinstance(v, bool):
-        return None, "wrong type"
-    if isinstance(v, (int, float)):
-        try:
-            return float(v), None
-        except OverflowError:
-            return None, "time out of range"
-    if isinstance(v, str):
-        s = v.strip()
-        if not s or len(s) > 64:
-            return None, "bad time"
-        try:
-            return float(s), None
-        except ValueError:
-            pass
-        try:
-            dt = datetime.fromisoformat(s)
-        except ValueError:
-            return None, "bad time"
-        if dt.tzinfo is None:
-            dt = dt.replace(tzinfo=timezone.utc)
-        try:
-            return dt.timestamp(), None
-        except (OverflowError, OSError, ValueError):
-            return None, "time out of range"
-    return None, "wrong type"
-
-
-def _num(d, key):
-    """(float, None) or (None, reason) of a numeric field."""
-    v = d.get(key)
-    if v is None:
-        return None, "missing field" if key not in d else "wrong type"
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        return None, "wrong type"
-    try:
-        f = float(v)
-    except OverflowError:
-        return None, "nan"  # an integer beyond float range: not a finite number
-    return f, None
-
-
-# =========================================================================== sinks
-
-
-# =========================================================================== machines
-
-
-# =========================================================================== the daemon
-
-
-class Daemon:
+class Daemon(Ingest, Checkpointing):
     """A running daemon. ``await start()``, then ``await wait_stopped()`` (or run it
     with :meth:`run` / :func:`run_daemon`); ``request_stop()`` (signal handlers call it)
     ends it cleanly: sources stop, the queue drains, files close with their footers,
@@ -148,14 +91,14 @@ class Daemon:
 
     Sources hand over batches with :meth:`submit` (awaits when the queue is full: TCP
     back-pressure) or :meth:`submit_nowait` (returns False and counts "overload"), and
-    report their own rejects with :meth:`reject`.
+    report their own rejects with :meth:`reject`. Validation and tracking are
+    :class:`~monitor.apps.daemon.ingest.Ingest`, checkpoints
+    :class:`~monitor.apps.daemon.checkpoint.Checkpointing`.
     """
 
     def __init__(self, config: DaemonConfig):
         self.config = config
         self.limits = config.limits
-        self.metrics = Metrics()
-        self._define_metrics()
         self.rejected: dict[str, int] = {}
         self.reject_log = RejectLog(log, self.limits.reject_log_interval_s, self.limits.reject_log_burst)
         self.machines: dict[str, MachineRuntime] = {}
@@ -165,12 +108,13 @@ class Daemon:
         self.http: HttpServer | None = None
         self.rerun: RerunSink | None = None
         self.alarm_file = None
-        self.lag = self.metrics.summary("spiralwatch_lag_seconds",
-                                        "Wall-clock time minus sample time at the tracker update, s (last 10000)")
+        self.lag = WindowSummary(10000)
+        self.registry = make_registry(self)
         self._tasks: list[asyncio.Task] = []
         self._stop = None
         self._stopped = None
         self._lock_fd = None
+        self._batch_source = None  # the source of the batch being processed (its rejects count on it)
         self.t0 = time.monotonic()
         self.started_wall = time.time()
         self.checkpoints = 0
@@ -178,438 +122,63 @@ class Daemon:
         self.replayed = 0
         self.last_flush_mono = None
         self.sink_errors = 0
+        self.sink_error_counts: dict[str, int] = {}
         self.loop_beat = time.monotonic()
         self.running = False
         self.source_state: dict[str, dict] = {}  # restored source positions (tail offsets)
         self._ck_busy = False
         self._ck_task = None
-        self._ck_cache: dict[str, tuple] = {}  # machine -> (change key, encoded snapshot)
+        self._ck_written: dict[str, tuple] = {}  # machine -> change key of its checkpoint file
+        self._ck_refs: dict[str, dict] = {}  # machine -> {"file", "replay_from"} of checkpoint.json
+        self.loop_lag_max = 0.0  # longest overshoot of a 10 ms sleep since the last reset, s
+        self.ck_stats: dict = {}
 
-    # ------------------------------------------------------------------ metrics
-
-    def _define_metrics(self):
-        m = self.metrics
-        self.m_accepted = m.counter("spiralwatch_samples_accepted_total", "Samples accepted", ("machine",))
-        self.m_durable = m.counter("spiralwatch_samples_durable_total",
-                                   "Accepted samples flushed to an MCAP file (survive kill -9)", ("machine",))
-        self.m_events = m.counter("spiralwatch_events_accepted_total", "Machine events accepted", ("machine",))
-        self.m_rejected = m.counter("spiralwatch_samples_rejected_total", "Inputs rejected, by reason", ("reason",))
-        self.m_alarms = m.counter("spiralwatch_alarms_total", "Alarms raised", ("machine",))
-        self.m_tracker_err = m.counter("spiralwatch_tracker_errors_total", "Tracker updates that raised", ("machine",))
-        self.m_state = m.gauge("spiralwatch_machine_state", "1 for the current tracker state of the machine",
-                               ("machine", "state"))
-        self.m_lag = m.gauge("spiralwatch_machine_lag_seconds", "Now minus the time of the last sample, s",
-                             ("machine",))
-        self.m_queue = m.gauge("spiralwatch_queue_depth", "Inputs waiting in the ingest queue")
-        self.m_files = m.counter("spiralwatch_files_written_total", "MCAP files created", ("machine",))
-        self.m_ckpt = m.counter("spiralwatch_checkpoints_total", "Checkpoints written")
-        self.m_ckpt_age = m.gauge("spiralwatch_checkpoint_age_seconds", "Time since the last checkpoint, s")
-        self.m_replayed = m.gauge("spiralwatch_replayed_samples", "Samples replayed from MCAP at start")
-        self.m_sink_err = m.counter("spiralwatch_sink_errors_total", "Sink write/flush failures", ("sink",))
-        self.m_conn = m.gauge("spiralwatch_source_connected", "1 when the source is connected/open", ("source",))
-        self.m_uptime = m.gauge("spiralwatch_uptime_seconds", "Seconds since the daemon started")
-        self.m_rss = m.gauge("process_resident_memory_bytes", "Resident set size, bytes")
-        self.m_rss_peak = m.gauge("process_peak_resident_memory_bytes", "Peak resident set size, bytes")
-        m.collectors.append(self._collect)
-
-    def _collect(self):
-        for name, mr in self.machines.items():
-            self.m_accepted.values[(name,)] = mr.accepted
-            self.m_events.values[(name,)] = mr.events
-            self.m_alarms.values[(name,)] = mr.alarms
-            self.m_tracker_err.values[(name,)] = mr.tracker_errors
-            if mr.sink is not None:
-                self.m_durable.values[(name,)] = mr.sink.durable
-                self.m_files.values[(name,)] = mr.sink.files
-            for st in STATES:
-                self.m_state.set((name, st), 1.0 if mr.state == st else 0.0)
-            if mr.last_sample_wall is not None:
-                self.m_lag.set((name,), mr.lag_s)
-        for reason, n in self.rejected.items():
-            self.m_rejected.values[(reason,)] = n
-        self.m_queue.set((), self.queued)
-        self.m_ckpt.values[()] = self.checkpoints
-        if self.last_checkpoint_mono is not None:
-            self.m_ckpt_age.set((), time.monotonic() - self.last_checkpoint_mono)
-        self.m_replayed.set((), self.replayed)
-        for src in self.sources:
-            self.m_conn.set((src.name,), 1.0 if src.connected else 0.0)
-        self.m_uptime.set((), time.monotonic() - self.t0)
-        cur, peak = rss_bytes()
-        if cur is not None:
-            self.m_rss.set((), cur)
-            self.m_rss_peak.set((), peak)
+    # ------------------------------------------------------------------ health and metrics
 
     def health(self):
-        now = time.monotonic()
-        stalled = now - self.loop_beat > max(5.0, 5 * self.config.flush_interval_s)
-        ok = self.running and not stalled
-        details = {
-            "uptime_s": round(now - self.t0, 3),
-            "queue_depth": self.queued,
-            "machines": {n: {"state": m.state, "accepted": m.accepted, "last_t": max(m.last_t.values(), default=None),
-                             "file": None if m.sink is None or m.sink.path is None else m.sink.path.name}
-                         for n, m in self.machines.items()},
-            "sources": {s.name: s.status() for s in self.sources},
-            "checkpoint_age_s": None if self.last_checkpoint_mono is None else round(now - self.last_checkpoint_mono, 3),
-            "rejected": dict(self.rejected),
-            "sink_errors": self.sink_errors,
-        }
-        if stalled:
-            details["problem"] = "the ingest loop has not run for %.1f s" % (now - self.loop_beat)
-        return ok, details
+        return health_report(self)
 
-    # ------------------------------------------------------------------ rejects and ingest
+    def render_metrics(self) -> bytes:
+        from prometheus_client import generate_latest
 
-    def reject(self, reason: str, origin: str, detail: str = "", n: int = 1) -> None:
+        return generate_latest(self.registry)
+
+    # ------------------------------------------------------------------ rejects and submission
+
+    def reject(self, reason: str, origin: str, detail: str = "", n: int = 1, source=None) -> None:
+        """Count ``n`` rejects under ``reason`` (on ``source``, else on the source of the
+        batch being processed) and log them, rate-limited."""
         self.rejected[reason] = self.rejected.get(reason, 0) + n
+        src = source if source is not None else self._batch_source
+        if src is not None:
+            src.rejects += n
         self.reject_log(reason, origin, detail, time.monotonic())
 
     def machine_for(self, name) -> MachineRuntime | None:
         return self.machines.get(name) if isinstance(name, str) else None
 
-    async def submit(self, items: list, origin: str, ack=None) -> None:
+    async def submit(self, items: list, origin: str, ack=None, source=None) -> None:
         """Queue a batch of inputs (dicts shaped like the TCP JSON lines); waits while the
         queue is full. ``ack()`` is called once the batch has been processed."""
         self.queued += len(items)
-        await self.queue.put((items, origin, time.monotonic(), ack))
+        await self.queue.put((items, origin, time.monotonic(), ack, source))
 
-    def submit_nowait(self, items: list, origin: str, ack=None) -> bool:
+    def submit_nowait(self, items: list, origin: str, ack=None, source=None) -> bool:
         try:
-            self.queue.put_nowait((items, origin, time.monotonic(), ack))
+            self.queue.put_nowait((items, origin, time.monotonic(), ack, source))
         except asyncio.QueueFull:
             self.reject("overload", origin, f"ingest queue full ({self.limits.queue_batches} batches); "
-                        f"{len(items)} inputs dropped", n=len(items))
+                        f"{len(items)} inputs dropped", n=len(items), source=source)
             return False
         self.queued += len(items)
         return True
 
-    def process(self, d, origin: str, recv: float | None = None) -> bool:
-        """Validate one input and, if it passes, track and record it. True when accepted."""
-        if not isinstance(d, dict):
-            self.reject("not an object", origin, f"a JSON {type(d).__name__}, not an object")
-            return False
-        name = d.get("machine")
-        mr = self.machines.get(name) if isinstance(name, str) else None
-        if mr is None:
-            if "machine" not in d:
-                self.reject("missing field", origin, "no 'machine'")
-            elif not isinstance(name, str):
-                self.reject("wrong type", origin, f"machine is {type(name).__name__}")
-            else:
-                self.reject("unknown machine", origin, f"machine {name[:80]!r} (known: {', '.join(self.machines)})")
-            return False
-        if not mr.bucket.take(recv if recv is not None else time.monotonic()):
-            self.reject("flood", origin, f"machine {name!r} above {self.limits.machine_rate:g} inputs/s")
-            return False
-        if "t" not in d:
-            self.reject("missing field", origin, f"machine {name!r}: no 't'")
-            return False
-        t, why = _parse_t(d["t"])
-        if why is not None:
-            self.reject(why, origin, f"machine {name!r}: t = {str(d['t'])[:64]!r}")
-            return False
-        if not math.isfinite(t):
-            self.reject("nan", origin, f"machine {name!r}: t = {t!r}")
-            return False
-        if t < max(self.limits.min_time_s, _MIN_T) or t >= _MAX_T:
-            self.reject("time out of range", origin, f"machine {name!r}: t = {t!r} s")
-            return False
-        if t > time.time() + self.limits.max_future_s:
-            self.reject("time in future", origin, f"machine {name!r}: t = {t!r} s is more than "
-                        f"{self.limits.max_future_s:g} s ahead of the clock")
-            return False
-        if "event" in d:
-            return self._process_event(mr, d, t, origin)
-        probe = d.get("probe")
-        if probe is None:
-            self.reject("missing field", origin, f"machine {name!r}: no 'probe'")
-            return False
-        if not isinstance(probe, str):
-            self.reject("wrong type", origin, f"machine {name!r}: probe is {type(probe).__name__}")
-            return False
-        if probe not in mr.probes:
-            self.reject("unknown probe", origin, f"machine {name!r}: probe {probe[:80]!r} "
-                        f"(accepted: {', '.join(mr.cfg.probes)})")
-            return False
-        vals = []
-        for key in ("amplitude_um_pp", "phase_lag_deg", "speed_rpm"):
-            v, why = _num(d, key)
-            if why is not None:
-                self.reject(why, origin, f"{name}/{probe}: {key} = {str(d.get(key))[:40]!r}")
-                return False
-            vals.append(v)
-        a, phi, speed = vals
-        q = d.get("quality", "good")
-        if q is None:
-            q = "good"
-        if not isinstance(q, str):
-            self.reject("wrong type", origin, f"{name}/{probe}: quality is {type(q).__name__}")
-            return False
-        why = None
-        if phi == 360.0:  # the same angle as 0 (plant systems report 0..360 inclusive)
-            phi = 0.0
-        if not (math.isfinite(a) and math.isfinite(phi) and math.isfinite(speed)):
-            why = "nan"
-        elif a < 0:
-            why = "negative amplitude"
-        elif a > self.limits.max_amplitude_um_pp:
-            why = "amplitude too large"
-        elif not 0.0 <= phi < 360.0:
-            why = "phase out of range"
-        elif speed < 0:
-            why = "negative speed"
-        elif speed > self.limits.max_speed_rpm:
-            why = "speed too large"
-        elif q not in QUALITY:
-            why = "unknown quality"
-        else:
-            rt = mr.resume_t.get(probe)
-            if rt is not None and t <= rt:
-                why = "already recorded"
-            else:
-                why = mr.validator.reason(t, probe, a, phi, speed, q)
-        if why is not None:
-            self.reject(why, origin, f"{name}/{probe}: t={t!r} A={a!r} phi={phi!r} rpm={speed!r} q={q!r}")
-            return False
-        mr.validator.check(t, probe, a, phi, speed, q, "")
-        self._accept(mr, Sample(t, probe, a, phi, speed, q))
-        return True
-
-    def _process_event(self, mr: MachineRuntime, d: dict, t: float, origin: str) -> bool:
-        kind = d.get("event")
-        if not isinstance(kind, str):
-            self.reject("wrong type", origin, f"machine {mr.name!r}: event is {type(kind).__name__}")
-            return False
-        if kind not in EVENT_KINDS:
-            self.reject("unknown event kind", origin, f"machine {mr.name!r}: event {kind[:40]!r} "
-                        f"(known: {', '.join(EVENT_KINDS)})")
-            return False
-        v = d.get("value")
-        if v is not None:
-            if isinstance(v, bool) or not isinstance(v, (int, float)):
-                self.reject("wrong type", origin, f"machine {mr.name!r}: event value {str(v)[:40]!r}")
-                return False
-            try:
-                v = float(v)
-            except OverflowError:
-                v = math.inf
-            if not math.isfinite(v):
-                self.reject("nan", origin, f"machine {mr.name!r}: event value {v!r}")
-                return False
-        text = d.get("text", "")
-        if text is None:
-            text = ""
-        if not isinstance(text, str):
-            self.reject("wrong type", origin, f"machine {mr.name!r}: event text is {type(text).__name__}")
-            return False
-        if mr.last_event_t is not None and t < mr.last_event_t:
-            self.reject("time backwards", origin, f"machine {mr.name!r}: event at {t!r} s before {mr.last_event_t!r} s")
-            return False
-        e = Event(t, kind, v, text[:1000])
-        self._apply_event(mr, e)
-        if mr.sink is not None:
-            try:
-                mr.sink.write_event(e)
-            except Exception as err:  # noqa: BLE001 - a sink failure must not stop ingest
-                self._sink_error("mcap", err)
-        return True
-
-    def _apply_event(self, mr: MachineRuntime, e: Event) -> None:
-        mr.last_event_t = e.t
-        mr.events += 1
-        try:
-            mr.tracker.event(e)
-        except Exception as err:  # noqa: BLE001
-            mr.tracker_errors += 1
-            log.error("machine %s: tracker.event failed: %s", mr.name, err)
-
-    def _track(self, mr: MachineRuntime, s: Sample, live: bool) -> None:
-        """The tracker part of accepting a sample (shared by live ingest and replay)."""
-        mr.last_t[s.probe] = s.t
-        if s.quality != "good":  # kept, not tracked (records.QUALITY)
-            return
-        try:
-            upd = mr.tracker.update(s)
-        except Exception as err:  # noqa: BLE001 - a tracker bug must not stop the daemon
-            mr.tracker_errors += 1
-            if live:
-                self.reject_log("tracker error", mr.name, f"{s.probe} t={s.t!r}: {type(err).__name__}: {err}",
-                                time.monotonic())
-            return
-        mr.tracked += 1
-        if upd.estimate is not None:
-            mr.estimate = upd.estimate
-        prev = mr.state
-        if upd.state is not None:
-            mr.state = upd.state
-        if not live:
-            return
-        alarms = list(upd.alarms)
-        if not mr.tracker.has_alarms and prev is not None and upd.state is not None and upd.state != prev:
-            alarms = [{"t": s.t, "kind": "state", "state": upd.state, "reason": f"{prev} -> {upd.state}"}]
-        for a in alarms:
-            self._alarm(mr, a, s.t)
-
-    def _accept(self, mr: MachineRuntime, s: Sample) -> None:
-        mr.accepted += 1
-        self._track(mr, s, live=True)
-        now = time.time()
-        lag = now - s.t
-        mr.lag_s = lag
-        mr.last_sample_wall = now
-        self.lag.observe(lag)
-        if mr.sink is not None:
-            try:
-                mr.sink.write_sample(s)
-            except Exception as err:  # noqa: BLE001
-                self._sink_error("mcap", err)
-        if self.rerun is not None:
-            self.rerun.sample(mr.name, s)
-
-    def _alarm(self, mr: MachineRuntime, a: dict, t: float) -> None:
-        mr.alarms += 1
-        rec = {"schema": "spiralwatch.alarm/1", "machine": mr.name, "t": a.get("t", t), "kind": a.get("kind"),
-               "state": a.get("state"), "probes": a.get("probes"), "reason": a.get("reason"),
-               "raised_at": time.time()}
-        rec.update({k: v for k, v in a.items() if k not in rec})
-        rec = _finite(rec)
-        log.warning("ALARM %s %s: %s (state %s)", mr.name, rec["kind"], rec["reason"], rec["state"])
-        if self.alarm_file is not None:
-            try:
-                self.alarm_file.write(json.dumps(rec, allow_nan=False) + "\n")
-                self.alarm_file.flush()
-            except (OSError, ValueError) as err:
-                self._sink_error("alarms", err)
-        if mr.sink is not None:
-            try:
-                mr.sink.write_alarm(rec)
-            except Exception as err:  # noqa: BLE001
-                self._sink_error("mcap", err)
-        if self.rerun is not None:
-            try:
-                self.rerun.text(mr.name, float(rec["t"]), f"{rec['kind']}: {rec['reason']} (state {rec['state']})")
-            except Exception as err:  # noqa: BLE001
-                self._sink_error("rerun", err)
-
     def _sink_error(self, sink: str, err: Exception) -> None:
         self.sink_errors += 1
-        self.m_sink_err.inc((sink,))
+        self.sink_error_counts[sink] = self.sink_error_counts.get(sink, 0) + 1
         self.reject_log(f"{sink} sink error", sink, f"{type(err).__name__}: {err}", time.monotonic())
 
-    # ------------------------------------------------------------------ checkpoint, replay
-
-    def _machine_snapshot(self, mr: MachineRuntime, clean: bool) -> dict:
-        return {
-            "tracker": mr.tracker.to_dict(), "tracker_options": mr.cfg.tracker,
-            "last_t": dict(mr.last_t), "last_event_t": mr.last_event_t, "state": mr.state,
-            "accepted": mr.accepted,
-            "replay_from": None if (clean or mr.sink is None or mr.sink.path is None) else mr.sink.path.name,
-        }
-
-    def _sources_snapshot(self) -> dict:
-        out = {}
-        for s in self.sources:
-            st = s.checkpoint()
-            if st is not None:
-                out[s.key] = st
-        return out
-
-    def _head(self, clean: bool) -> dict:
-        return {"schema": CHECKPOINT_SCHEMA, "written_at": time.time(), "clean": bool(clean), "pid": os.getpid()}
-
-    def checkpoint_dict(self, clean: bool = False) -> dict:
-        """The checkpoint as a dict (call after :meth:`flush_sinks`)."""
-        return {**self._head(clean), "machines": {n: self._machine_snapshot(m, clean) for n, m in self.machines.items()},
-                "sources": self._sources_snapshot()}
-
-    def write_checkpoint(self, clean: bool = False) -> None:
-        """Flush every sink, then write the checkpoint atomically (never ahead of the files)."""
-        self.flush_sinks()
-        write_json_atomic(self.config.checkpoint_dir / CHECKPOINT_NAME, self.checkpoint_dict(clean))
-        self.checkpoints += 1
-        self.last_checkpoint_mono = time.monotonic()
-
-    async def write_checkpoint_async(self) -> None:
-        """As :meth:`write_checkpoint`, without stalling ingest: a tracker state is
-        10-400 kB of JSON, so machines are snapshotted and encoded one at a time with the
-        loop free in between, an unchanged machine reuses its last encoding, and the
-        write and fsyncs run in a worker thread.
-
-        Consistency: the source positions are taken first; then each machine's sink is
-        flushed right before its snapshot. A machine's snapshot therefore never holds a
-        sample that is not in its files, and a tail offset never passes a sample that
-        is not in the files either (it was processed before the positions were taken).
-        """
-        if self._ck_busy:
-            return
-        self._ck_busy = True
-        try:
-            sources = self._sources_snapshot()
-            parts = []
-            for name, mr in list(self.machines.items()):
-                key = (mr.accepted, mr.events, mr.tracker_errors, None if mr.sink is None else str(mr.sink.path))
-                cached = self._ck_cache.get(name)
-                if cached is not None and cached[0] == key:
-                    enc = cached[1]
-                else:
-                    if mr.sink is not None:
-                        try:
-                            mr.sink.flush()
-                        except Exception as err:  # noqa: BLE001
-                            self._sink_error("mcap", err)
-                    enc = json.dumps(self._machine_snapshot(mr, False), separators=(",", ":"))
-                    self._ck_cache[name] = (key, enc)
-                    await asyncio.sleep(0)  # let ingest run between machines
-                parts.append(json.dumps(name) + ":" + enc)
-            head = json.dumps({**self._head(False), "sources": sources}, separators=(",", ":"))
-            data = (head[:-1] + ',"machines":{' + ",".join(parts) + "}}").encode()
-            await asyncio.to_thread(write_bytes_atomic, self.config.checkpoint_dir / CHECKPOINT_NAME, data)
-            self.checkpoints += 1
-            self.last_checkpoint_mono = time.monotonic()
-        finally:
-            self._ck_busy = False
-
-    def flush_sinks(self) -> None:
-        for mr in self.machines.values():
-            if mr.sink is not None:
-                try:
-                    mr.sink.flush()
-                except Exception as err:  # noqa: BLE001
-                    self._sink_error("mcap", err)
-        self.last_flush_mono = time.monotonic()
-
-    def _restore(self, ck: dict | None) -> None:
-        for mc in self.config.machines:
-            tracker = None
-            restored = False
-            st = (ck or {}).get("machines", {}).get(mc.name)
-            if st is not None:
-                same = st.get("tracker_options") == mc.tracker and st.get("tracker", {}).get("class") == mc.tracker_class
-                if same:
-                    try:
-                        tracker = TrackerAdapter.from_dict(st["tracker"])
-                        restored = True
-                    except Exception as err:  # noqa: BLE001 - an unreadable state: start afresh, say so
-                        log.error("machine %s: tracker state in the checkpoint cannot be restored (%s); "
-                                  "starting the tracker afresh", mc.name, err)
-                else:
-                    log.warning("machine %s: tracker options changed since the checkpoint; starting the tracker "
-                                "afresh (the recorded samples are kept)", mc.name)
-            if tracker is None:
-                tracker = TrackerAdapter.create(mc.tracker_class, mc.tracker, mc.probes)
-            mr = MachineRuntime(mc, self.limits, tracker)
-            if st is not None:
-                mr.last_t = {p: float(t) for p, t in (st.get("last_t") or {}).items() if p in mr.probes}
-                mr.last_event_t = st.get("last_event_t")
-                if restored:
-                    mr.state = st.get("state")
-                mr.replay_from = st.get("replay_from")
-            self.machines[mc.name] = mr
-        for name in (ck or {}).get("machines", {}):
-            if name not in self.machines:
-                log.warning("machine %s is in the checkpoint but not in the configuration: its state is dropped", name)
-        self.source_state = dict((ck or {}).get("sources") or {})
+    # ------------------------------------------------------------------ replay and recovery
 
     def _replay(self, mr: MachineRuntime, sink: RollingMcap) -> int:
         """Feed the tracker the samples recorded after the checkpoint (from the MCAP file
@@ -625,6 +194,7 @@ class Daemon:
         n = 0
         cut = dict(mr.last_t)
         cut_ev = mr.last_event_t
+        seen_ev = set(mr.recent_events)
         for p in files:
             counter = ReadCounter(str(p))
             try:
@@ -637,7 +207,7 @@ class Daemon:
                                            obj.speed_rpm, obj.quality, "")
                         n += 1
                     elif topic == TOPIC_EVENTS:
-                        if cut_ev is not None and obj.t <= cut_ev:
+                        if (obj.t, obj.kind) in seen_ev or (cut_ev is not None and obj.t < cut_ev):
                             continue
                         self._apply_event(mr, obj)
             except SpiralwatchError as err:
@@ -645,6 +215,25 @@ class Daemon:
         if n:
             log.info("machine %s: replayed %d samples recorded after the checkpoint", mr.name, n)
         return n
+
+    def _alarms_seen(self, path) -> None:
+        """(t, kind) of the alarms already in the alarm file (its last MiB), per machine: an
+        alarm raised again by a resend after a kill -9 is not written twice."""
+        try:
+            with open(path, "rb") as f:
+                f.seek(0, os.SEEK_END)
+                f.seek(max(0, f.tell() - (1 << 20)))
+                tail = f.read()
+        except OSError:
+            return
+        for line in tail.splitlines():
+            try:
+                a = json.loads(line)
+                mr = self.machines.get(a.get("machine"))
+                if mr is not None:
+                    mr.alarms_seen.add((a["t"], a["kind"]))
+            except (ValueError, KeyError, TypeError, AttributeError):
+                continue  # the first (cut) line, or one torn by a kill
 
     def _recover_files(self, sink: RollingMcap) -> None:
         """Rewrite the machine's footerless files (a kill) into valid MCAP, in place."""
@@ -700,36 +289,42 @@ class Daemon:
         self._stopped = asyncio.Event()
         self.queue = asyncio.Queue(maxsize=self.limits.queue_batches)
         self._lock()
+        t_restore = time.perf_counter()
         ck = read_checkpoint(cfg.checkpoint_dir)
         self._restore(ck)
+        self.ck_stats["restore_s"] = time.perf_counter() - t_restore
         for mr in self.machines.values():
             if cfg.mcap is not None:
                 sink = RollingMcap(cfg.mcap, mr.cfg)
                 if ck is not None:
-                    self.replayed += self._replay(mr, sink)
+                    n = self._replay(mr, sink)
+                    self.replayed += n
+                    mr.restored_clean = mr.restored_clean and n == 0
                 if cfg.mcap.recover_on_start:
                     self._recover_files(sink)
                 sink.open()
                 mr.sink = sink
             mr.resume_t = dict(mr.last_t)
+            mr.resume_event_t = mr.last_event_t
         if cfg.alarms_path is not None:
             cfg.alarms_path.parent.mkdir(parents=True, exist_ok=True)
+            self._alarms_seen(cfg.alarms_path)
             self.alarm_file = open(cfg.alarms_path, "a", encoding="utf-8")
         if cfg.rerun is not None:
             try:
                 self.rerun = RerunSink(cfg.rerun)
             except Exception as err:  # noqa: BLE001 - the live view is optional
                 log.error("rerun sink disabled: %s", err)
-        from monitor.apps.daemon import sources as _sources
-
-        self.sources = _sources.build_sources(self)
+        self.sources = build_sources(self)
         for s in self.sources:
             st = self.source_state.get(s.key)
             if st is not None:
                 s.restore(st)
-        self.write_checkpoint()
+        (cfg.checkpoint_dir / "machines").mkdir(parents=True, exist_ok=True)
+        self._adopt_checkpoint(ck)
+        self._write_head(False, self._sources_snapshot())  # where to replay from, should we be killed now
         if cfg.http is not None:
-            self.http = HttpServer(cfg.http.host, cfg.http.port, self.health, self.metrics.render)
+            self.http = HttpServer(cfg.http.host, cfg.http.port, self.health, self.render_metrics, token=cfg.http.token)
             try:
                 await self.http.start()
             except OSError as err:
@@ -741,7 +336,8 @@ class Daemon:
                 raise DaemonError(f"{s.name} {s.address() or ''}: {err.strerror or err}") from err
         self.running = True
         self._tasks = [asyncio.create_task(self._consume(), name="consume"),
-                       asyncio.create_task(self._timer(), name="timer")]
+                       asyncio.create_task(self._timer(), name="timer"),
+                       asyncio.create_task(self._heartbeat(), name="heartbeat")]
         self._write_runtime()
         log.info("daemon started: %d machines, %s", len(self.machines), self.describe())
 
@@ -765,10 +361,18 @@ class Daemon:
         q = self.queue
         n_since_yield = 0
         while True:
-            items, origin, recv, ack = await q.get()
+            items, origin, recv, ack, src = await q.get()
             self.loop_beat = time.monotonic()
-            for d in items:
-                self.process(d, origin, recv)
+            self._batch_source = src
+            try:
+                for d in items:
+                    try:
+                        self.process(d, origin, recv)
+                    except Exception as err:  # noqa: BLE001 - a bug on one input must not stop the daemon
+                        log.exception("processing an input from %s failed", origin)
+                        self.reject("internal error", origin, f"{type(err).__name__}: {err}")
+            finally:
+                self._batch_source = None
             self.queued -= len(items)
             if ack is not None:
                 try:
@@ -780,6 +384,13 @@ class Daemon:
             if n_since_yield >= 2000 or q.empty():
                 n_since_yield = 0
                 await asyncio.sleep(0)  # let sources, timers and HTTP run
+
+    async def _heartbeat(self) -> None:
+        """Measure how long the loop is held: the overshoot of a 10 ms sleep."""
+        while True:
+            t = time.perf_counter()
+            await asyncio.sleep(0.01)
+            self.loop_lag_max = max(self.loop_lag_max, time.perf_counter() - t - 0.01)
 
     async def _timer(self) -> None:
         cfg = self.config
@@ -836,8 +447,9 @@ class Daemon:
                 await s.stop()
             except Exception as err:  # noqa: BLE001
                 log.error("stopping %s: %s", s.name, err)
-        consume, timer = self._tasks
+        consume, timer, beat = self._tasks
         timer.cancel()
+        beat.cancel()
         if self._ck_task is not None and not self._ck_task.done():
             try:
                 await self._ck_task  # a checkpoint being written finishes first
@@ -853,9 +465,11 @@ class Daemon:
             except (asyncio.CancelledError, Exception):  # noqa: BLE001
                 pass
         while not self.queue.empty():  # whatever is left (consumer stopped early)
-            items, origin, recv, ack = self.queue.get_nowait()
+            items, origin, recv, ack, src = self.queue.get_nowait()
+            self._batch_source = src
             for d in items:
                 self.process(d, origin, recv)
+            self._batch_source = None
             self.queued -= len(items)
             if ack is not None:
                 ack()
@@ -866,8 +480,7 @@ class Daemon:
                 except Exception as err:  # noqa: BLE001
                     self._sink_error("mcap", err)
         try:
-            write_json_atomic(self.config.checkpoint_dir / CHECKPOINT_NAME, self.checkpoint_dict(clean=True))
-            self.checkpoints += 1
+            self.write_checkpoint(clean=True)
         except OSError as err:
             log.error("final checkpoint failed: %s", err)
         if self.rerun is not None:
