@@ -744,6 +744,43 @@ def test_tcp_end_to_end_mcap_metrics_and_clean_stop(tmp_path):
     ck = dcheckpoint.read_checkpoint(tmp_path / "state")
     assert ck["clean"] and ck["machines"]["TG1"]["state"] == "spiral confirmed"
     assert not (tmp_path / "state" / dcheckpoint.RUNTIME_NAME).exists()
+    _alarm_channel_is_replays(reports[0][0], tmp_path / "replay")
+
+
+def _alarm_channels(path):
+    """(topic, schema name, encoding, schema bytes) of the alarm channel and its messages."""
+    from mcap.reader import make_reader
+
+    from monitor.sinks.topics import TOPIC_ALARMS
+
+    with open(path, "rb") as f:
+        r = make_reader(f)
+        summary = r.get_summary()
+        (ch,) = [c for c in summary.channels.values() if c.topic == TOPIC_ALARMS]
+        sc = summary.schemas[ch.schema_id]
+        msgs = [json.loads(m.data) for _s, _c, m in r.iter_messages(topics=[TOPIC_ALARMS])]
+    return (ch.topic, ch.message_encoding, sc.name, sc.encoding, sc.data), msgs
+
+
+def _alarm_channel_is_replays(daemon_file, out_dir):
+    """Issue 13 item 6: the daemon's alarms are on replay's topic with replay's schema."""
+    from monitor.apps.replay import replay
+    from monitor.sinks.topics import RESULT_VERSION, SCHEMAS, TOPIC_ALARMS
+
+    from monitor.tracking.tracker import TrackerConfig
+
+    conf = TrackerConfig.from_dict({"probes": ["DE X", "DE Y"], "noise_um": 0.2})  # the daemon's [machine.tracker]
+    res = replay(daemon_file, out_dir=out_dir, rrd=False, diagnose=False, config=conf)
+    ours, ours_msgs = _alarm_channels(daemon_file)
+    theirs, theirs_msgs = _alarm_channels(res.outputs["mcap"])
+    assert ours == theirs and ours[2] == SCHEMAS[TOPIC_ALARMS][0]
+    assert ours_msgs and theirs_msgs
+    props = set(json.loads(ours[4])["properties"])
+    required = set(json.loads(ours[4])["required"])
+    for m in ours_msgs + theirs_msgs:
+        assert m["version"] == RESULT_VERSION and required <= set(m) and set(m) <= props, m
+    assert all(m["machine"] == "TG1" for m in ours_msgs)
+    assert [(m["kind"], m["t"]) for m in ours_msgs][:2] == [(m["kind"], m["t"]) for m in theirs_msgs][:2]
 
 
 def _stateful_junk(valid_lines):

@@ -299,7 +299,7 @@ class Ingest:
                 self._sink_error("alarms", err)
         if mr.sink is not None:
             try:
-                mr.sink.write_alarm(rec)
+                mr.sink.write_alarm({k: v for k, v in rec.items() if k != "schema"})  # the MCAP schema is versioned
             except Exception as err:  # noqa: BLE001
                 self._sink_error("mcap", err)
         if self.rerun is not None:
