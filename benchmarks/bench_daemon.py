@@ -13,17 +13,28 @@ Starts ``spiralwatch daemon`` (real tracker, MCAP sink, HTTP metrics) as a subpr
    sample's send time, as the daemon reports it (``spiralwatch_lag_seconds`` summary
    over its last 10000 samples, scraped several times and pooled by median);
 
+3. **RSS** over ``--minutes`` (default 2; the issue asks for 10: ``--minutes 10``) at the
+   plant rate, sampled every 10 s from the daemon's own metrics;
+4. **checkpoint stall and restore** of the fleet, in-process (:func:`checkpoint_bench`):
+   ``--machines`` trackers of ``--probes`` probes each warmed with ``--warm-scans`` scans,
+   then one periodic checkpoint while a feeder offers 800 samples/s: the time the
+   checkpoint holds the event loop (sum of its steps, longest step, longest 10 ms
+   heartbeat overshoot) against the baseline of encoding every tracker on the loop
+   (what the daemon did before), and the restore time of the fleet from the files. The
+   tracker's own state size is issue 12's: this measures the current tracker.
+
 and prints samples/s, peak RSS (VmHWM of the daemon) and latency p50/p95. A scan of
 800 lines shares one send time, so the latency includes the wait of a line behind the
-lines of its scan. Bounded in count and time (about 100 s with the defaults); nothing
-leaves 127.0.0.1.
+lines of its scan. Bounded in count and time; nothing leaves 127.0.0.1.
 
-    .venv/bin/python benchmarks/bench_daemon.py [--machines 100 --probes 8 --seconds 40]
+    .venv/bin/python benchmarks/bench_daemon.py [--machines 100 --probes 8 --seconds 40 --minutes 10]
+    .venv/bin/python benchmarks/bench_daemon.py --checkpoint-only [--warm-scans 1000]
 """
 
 from __future__ import annotations
 
 import argparse
+import asyncio
 import json
 import os
 import shutil
@@ -44,7 +55,7 @@ sys.path.insert(0, str(ROOT))
 
 from monitor.apps.daemon.health import http_get, metric_value, parse_metrics  # noqa: E402
 
-CODE = ("from monitor import cmd_daemon\nfrom monitor.cli import main\n"
+CODE = ("import monitor.cli.daemon\nfrom monitor.cli import main\n"
         "raise SystemExit(main(['daemon', '--config', {cfg!r}, '--log-level', 'warning']))")
 
 
@@ -130,6 +141,85 @@ def accepted(m):
     return metric_value(m, "spiralwatch_samples_accepted_total")
 
 
+def checkpoint_bench(n_machines: int, n_probes: int, warm_scans: int, work: Path) -> None:
+    """Checkpoint stall and restore of a warmed fleet, in-process (docstring, item 4)."""
+    from monitor.apps.daemon import checkpoint as dck
+    from monitor.apps.daemon import core as dm
+    from monitor.apps.daemon.config import load_config
+    from monitor.io.records import Sample
+
+    text = config_text(n_machines, n_probes, 3600.0).replace("[sources.tcp]", "[sources.tcp]\nidle_timeout_s = 3600")
+    (work / "ck.toml").write_text(text)
+    cfg = load_config(work / "ck.toml")
+    d = dm.Daemon(cfg)
+    d._restore(None)
+    rng = np.random.default_rng(2)
+    t0 = time.time() - warm_scans - 3600.0
+    t_warm = time.perf_counter()
+    base_a = rng.uniform(20, 60, n_probes)
+    for mr in d.machines.values():  # warm every tracker directly (the daemon's path costs the same per update)
+        for k in range(warm_scans):
+            ang = 2 * np.pi * k / 1200.0
+            for j, p in enumerate(mr.cfg.probes):
+                ph = (100.0 * j - np.degrees(ang) + rng.normal(0, 0.3)) % 360.0
+                mr.tracker.update(Sample(t0 + k, p, base_a[j] + 4 * np.cos(ang), ph, 3600.0))
+                mr.tracker.tracker.pop_alarms()
+            mr.accepted += n_probes
+            mr.last_t = {p: t0 + k for p in mr.cfg.probes}
+    warm_s = time.perf_counter() - t_warm
+    sizes = [len(dck._encode_machine(mr.tracker, d._machine_fields(mr))) for mr in list(d.machines.values())[:3]]
+    print(f"checkpoint bench: {n_machines} x {n_probes} trackers warmed with {warm_scans} scans each in "
+          f"{warm_s:.0f} s; state {statistics.mean(sizes) / 2**20:.2f} MiB per machine (current tracker, issue 12)")
+
+    # baseline: what the daemon did before, every tracker encoded on the loop
+    t = time.perf_counter()
+    for mr in d.machines.values():
+        json.dumps(d._machine_fields(mr) | {"tracker": mr.tracker.to_dict()}, separators=(",", ":"))
+    base = time.perf_counter() - t
+
+    async def periodic():
+        (cfg.checkpoint_dir / "machines").mkdir(parents=True, exist_ok=True)
+        d.queue = asyncio.Queue()
+        beat = asyncio.create_task(d._heartbeat())
+        names = list(d.machines)
+        stop = asyncio.Event()
+
+        async def feeder():  # 800 samples/s offered while the checkpoint runs
+            k = warm_scans
+            while not stop.is_set():
+                for name in names:
+                    for p in d.machines[name].cfg.probes:
+                        d.process({"machine": name, "t": t0 + k, "probe": p, "amplitude_um_pp": 30.0,
+                                   "phase_lag_deg": float(k % 360), "speed_rpm": 3600.0}, "bench")
+                    await asyncio.sleep(1.0 / len(names))
+                k += 1
+
+        f = asyncio.create_task(feeder())
+        await asyncio.sleep(1.0)
+        quiet = d.loop_lag_max  # the feeder alone: the overshoot the machine shows without a checkpoint
+        await d.write_checkpoint_async()
+        stop.set()
+        await f
+        beat.cancel()
+        return quiet
+
+    quiet = asyncio.run(periodic())
+    st = d.ck_stats
+    print(f"checkpoint at steady state ({st['machines_written']} machines written, {st['duration_s']:.1f} s wall): "
+          f"event loop held {st['loop_s'] * 1e3:.1f} ms in total (target <= 50 ms), longest step "
+          f"{st['max_step_s'] * 1e3:.1f} ms, longest heartbeat overshoot {st['loop_lag_max_s'] * 1e3:.1f} ms "
+          f"(without a checkpoint: {quiet * 1e3:.1f} ms); "
+          f"baseline (encode on the loop) {base * 1e3:.0f} ms: {base / max(st['loop_s'], 1e-9):.0f}x less")
+    t = time.perf_counter()
+    ck = dck.read_checkpoint(cfg.checkpoint_dir)
+    d2 = dm.Daemon(cfg)
+    d2._restore(ck)
+    restore = time.perf_counter() - t
+    n_ok = sum(mr.restored_clean for mr in d2.machines.values())
+    print(f"restore of the fleet from the checkpoint: {restore:.2f} s (target <= 2 s); {n_ok} of "
+          f"{len(d2.machines)} trackers restored")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--machines", type=int, default=100)
@@ -142,10 +232,19 @@ def main(argv=None) -> int:
     ap.add_argument("--latency-rate", type=float, help="offered samples/s of the latency phase "
                     "(default: --latency-fraction x the measured throughput)")
     ap.add_argument("--checkpoint-interval", type=float, default=30.0)
+    ap.add_argument("--minutes", type=float, default=2.0, help="RSS phase at the plant rate (issue: 10)")
+    ap.add_argument("--warm-scans", type=int, default=600, help="scans per tracker before the checkpoint bench")
+    ap.add_argument("--checkpoint-only", action="store_true", help="only the in-process checkpoint bench")
     ap.add_argument("--keep", action="store_true", help="keep the temporary directory")
     args = ap.parse_args(argv)
 
     work = Path(tempfile.mkdtemp(prefix="spiralwatch-bench-daemon-"))
+    if args.checkpoint_only:
+        try:
+            checkpoint_bench(args.machines, args.probes, args.warm_scans, work)
+        finally:
+            shutil.rmtree(work, ignore_errors=True)
+        return 0
     cfg = work / "daemon.toml"
     cfg.write_text(config_text(args.machines, args.probes, args.checkpoint_interval))
     env = dict(os.environ, CI="true", OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT))
@@ -226,7 +325,26 @@ def main(argv=None) -> int:
                   f"{paced / n_streams:.1f} Hz per probe): send -> tracker update p50 {p50:.1f} ms, p95 {p95:.1f} ms")
             time.sleep(1.0)
 
+        # ---- 3. RSS over a bounded run at the plant rate
+        snd3 = Sender(addr, args.machines, args.probes, rate=float(n_streams), max_samples=10**12)
+        snd3.k, snd3.last_t = k_next, t_last
+        snd3.start()
+        rss = []
+        t_rss = time.monotonic()
+        while time.monotonic() - t_rss < args.minutes * 60:
+            time.sleep(min(10.0, args.minutes * 60 / 6))
+            rss.append(metric_value(scrape(hport), "process_resident_memory_bytes"))
+        snd3.stop.set()
+        snd3.join(30)
+        print(f"RSS over {args.minutes:g} min at {n_streams} samples/s: start {rss[0] / 2**20:.0f} MiB, end "
+              f"{rss[-1] / 2**20:.0f} MiB, max {max(rss) / 2**20:.0f} MiB ({len(rss)} scrapes)")
         m = scrape(hport)
+        ck_loop = metric_value(m, "spiralwatch_checkpoint_loop_seconds")
+        if ck_loop:
+            print(f"last periodic checkpoint in the run: event loop held {ck_loop * 1e3:.1f} ms in total, "
+                  f"longest heartbeat overshoot "
+                  f"{metric_value(m, 'spiralwatch_checkpoint_loop_lag_max_seconds') * 1e3:.1f} ms, wall "
+                  f"{metric_value(m, 'spiralwatch_checkpoint_duration_seconds'):.1f} s")
         peak = metric_value(m, "process_peak_resident_memory_bytes")
         rej = sum(v for (n, _l), v in m.items() if n == "spiralwatch_samples_rejected_total")
         files = metric_value(m, "spiralwatch_files_written_total")
@@ -235,10 +353,26 @@ def main(argv=None) -> int:
         rc = proc.wait(120)
         stop_s = time.monotonic() - t_stop
         size = sum(p.stat().st_size for p in (work / "rec").rglob("*.mcap"))
-        ck = (work / "state" / "checkpoint.json").stat().st_size
+        ck = sum(p.stat().st_size for p in (work / "state").rglob("*.json"))
         print(f"peak RSS of the daemon: {peak / 2**20:.0f} MiB; rejected {rej:.0f}; {files:.0f} MCAP files, "
               f"{size / 2**20:.1f} MiB ({size / max(accepted(m), 1):.0f} B/sample); checkpoint {ck / 2**20:.1f} MiB")
         print(f"clean stop (drain, close {files:.0f} files, final checkpoint) in {stop_s:.1f} s, exit code {rc}")
+        # ---- restore of what this run checkpointed
+        proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
+        info = None
+        while info is None:
+            if proc.poll() is not None:
+                raise SystemExit(f"daemon exited: {(work / 'daemon.log').read_text()[-2000:]}")
+            try:
+                info = json.loads((work / "state" / "daemon.json").read_text())
+                info = info if info.get("pid") == proc.pid else None
+            except (OSError, ValueError):
+                time.sleep(0.05)
+        m = scrape(info["http"]["port"])
+        print(f"restart: restore of the checkpoint took {metric_value(m, 'spiralwatch_restore_seconds'):.2f} s")
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(120)
+        checkpoint_bench(args.machines, args.probes, args.warm_scans, work)
         return 0 if rc == 0 else 1
     finally:
         if proc.poll() is None:

@@ -52,7 +52,7 @@ def server_ssl_context(cert, key, where: str):
 
 
 class _Conn:
-    __slots__ = ("writer", "peer", "origin", "last_active", "partial_since", "opened")
+    __slots__ = ("writer", "peer", "origin", "last_active", "partial_since", "opened", "waiting")
 
     def __init__(self, writer, peer, origin, now):
         self.writer = writer
@@ -61,6 +61,7 @@ class _Conn:
         self.last_active = now
         self.partial_since = None
         self.opened = now
+        self.waiting = False  # the daemon is not reading it (ingest queue full): no timeout runs
 
     def close(self) -> None:
         tr = self.writer.transport
@@ -131,6 +132,8 @@ class TcpSource(Source):
             await asyncio.sleep(period)
             now = time.monotonic()
             for c in list(self.conns.values()):
+                if c.waiting:
+                    continue
                 if c.partial_since is not None and now - c.partial_since > cfg.line_timeout_s:
                     self.reject("line timeout", c.origin, f"a partial line for more than {cfg.line_timeout_s:g} s")
                     self._drop(c)
@@ -151,7 +154,7 @@ class TcpSource(Source):
                         f"(max_connections_per_peer = {self.cfg.max_connections_per_peer})")
             return None
         if len(self.conns) >= lim.max_connections:
-            oldest = min(self.conns.values(), key=lambda c: c.last_active)
+            oldest = min(self.conns.values(), key=lambda c: (c.waiting, c.last_active))
             self.reject("evicted", oldest.origin, f"idle {now - oldest.last_active:.1f} s, the longest of "
                         f"{len(self.conns)} connections (max_connections = {lim.max_connections})")
             self._drop(oldest)
@@ -244,7 +247,15 @@ class TcpSource(Source):
                         self.reject("invalid json", origin, f"{str(err)[:80]}: {line[:60]!r}")
                 if items:
                     self.delivered(items)
-                    await d.submit(items, origin, source=self)
+                    c.waiting = True
+                    try:
+                        await d.submit(items, origin, source=self)
+                    finally:
+                        c.waiting = False
+                    now = time.monotonic()  # the wait was the daemon's, not the sender's
+                    c.last_active = now
+                    if c.partial_since is not None:
+                        c.partial_since = now
             if buf.strip() and not discarding and not first:  # last line without a newline
                 try:
                     await d.submit([loads(buf)], origin, source=self)
