@@ -131,6 +131,20 @@ class Sender(threading.Thread):
                 self.sent += self.n
 
 
+def wait_ready(proc, work: Path) -> dict:
+    """The daemon's runtime file (ports) once this daemon process has written it."""
+    while True:
+        if proc.poll() is not None:
+            raise SystemExit(f"daemon exited: {(work / 'daemon.log').read_text()[-2000:]}")
+        try:
+            info = json.loads((work / "state" / "daemon.json").read_text())
+            if info.get("pid") == proc.pid:
+                return info
+        except (OSError, ValueError):
+            pass
+        time.sleep(0.05)
+
+
 def scrape(port):
     status, body = http_get("127.0.0.1", port, "/metrics", timeout=30)
     assert status == 200, status
@@ -253,17 +267,9 @@ def main(argv=None) -> int:
     cmd = [sys.executable, "-c", CODE.format(cfg=str(cfg))]
     if os.environ.get("BENCH_DAEMON_CMD"):  # e.g. a profiling wrapper taking the config path
         cmd = os.environ["BENCH_DAEMON_CMD"].split() + [str(cfg)]
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=env,
-                            stdout=log, stderr=subprocess.STDOUT)
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
     try:
-        info = None
-        while info is None:
-            if proc.poll() is not None:
-                raise SystemExit(f"daemon exited: {(work / 'daemon.log').read_text()[-2000:]}")
-            try:
-                info = json.loads((work / "state" / "daemon.json").read_text())
-            except (OSError, ValueError):
-                time.sleep(0.05)
+        info = wait_ready(proc, work)
         start_s = time.monotonic() - t_launch
         addr = ("127.0.0.1", info["tcp"]["port"])
         hport = info["http"]["port"]
@@ -359,15 +365,7 @@ def main(argv=None) -> int:
         print(f"clean stop (drain, close {files:.0f} files, final checkpoint) in {stop_s:.1f} s, exit code {rc}")
         # ---- restore of what this run checkpointed
         proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
-        info = None
-        while info is None:
-            if proc.poll() is not None:
-                raise SystemExit(f"daemon exited: {(work / 'daemon.log').read_text()[-2000:]}")
-            try:
-                info = json.loads((work / "state" / "daemon.json").read_text())
-                info = info if info.get("pid") == proc.pid else None
-            except (OSError, ValueError):
-                time.sleep(0.05)
+        info = wait_ready(proc, work)
         m = scrape(info["http"]["port"])
         print(f"restart: restore of the checkpoint took {metric_value(m, 'spiralwatch_restore_seconds'):.2f} s")
         proc.send_signal(signal.SIGTERM)

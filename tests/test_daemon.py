@@ -198,12 +198,12 @@ class DaemonProcess:
         return ("127.0.0.1", self.info["tcp"]["port"])
 
     def metrics(self):
-        status, body = http_get("127.0.0.1", self.info["http"]["port"], "/metrics")
+        status, body = http_get("127.0.0.1", self.info["http"]["port"], "/metrics", timeout=30)
         assert status == 200
         return parse_metrics(body)
 
     def health(self):
-        status, body = http_get("127.0.0.1", self.info["http"]["port"], "/healthz")
+        status, body = http_get("127.0.0.1", self.info["http"]["port"], "/healthz", timeout=30)
         return status, json.loads(body)
 
     def value(self, name, **labels):

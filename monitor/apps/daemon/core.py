@@ -41,7 +41,6 @@ import time
 
 from monitor.apps.daemon.adapter import TrackerAdapter
 from monitor.apps.daemon.checkpoint import (
-    CHECKPOINT_NAME,
     RUNTIME_NAME,
     Checkpointing,
     read_checkpoint,
