@@ -380,7 +380,7 @@ class Daemon(Ingest, Checkpointing):
                     log.error("source acknowledgement failed: %s", err)
             q.task_done()
             n_since_yield += len(items)
-            if n_since_yield >= 2000 or q.empty():
+            if n_since_yield >= 256 or q.empty():
                 n_since_yield = 0
                 await asyncio.sleep(0)  # let sources, timers and HTTP run
 
