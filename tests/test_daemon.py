@@ -765,7 +765,7 @@ def _alarm_channels(path):
 def _alarm_channel_is_replays(daemon_file, out_dir):
     """Issue 13 item 6: the daemon's alarms are on replay's topic with replay's schema."""
     from monitor.apps.replay import replay
-    from monitor.sinks.topics import RESULT_VERSION, SCHEMAS, TOPIC_ALARMS
+    from monitor.sinks.topics import SCHEMAS, TOPIC_ALARMS, VERSIONS
 
     from monitor.tracking.tracker import TrackerConfig
 
@@ -778,7 +778,7 @@ def _alarm_channel_is_replays(daemon_file, out_dir):
     props = set(json.loads(ours[4])["properties"])
     required = set(json.loads(ours[4])["required"])
     for m in ours_msgs + theirs_msgs:
-        assert m["version"] == RESULT_VERSION and required <= set(m) and set(m) <= props, m
+        assert m["version"] == VERSIONS[TOPIC_ALARMS] and required <= set(m) and set(m) <= props, m
     assert all(m["machine"] == "TG1" for m in ours_msgs)
     assert [(m["kind"], m["t"]) for m in ours_msgs][:2] == [(m["kind"], m["t"]) for m in theirs_msgs][:2]
 
