@@ -83,13 +83,13 @@ def clipped_samples(x, full_scale=None, *, min_run: int = 8) -> np.ndarray:
     if x.size == 0:
         return out
     for rail in (np.min(x), np.max(x)):
-        at = x == rail
-        if not at.any():
-            continue
-        d = np.diff(np.concatenate([[0], at.astype(np.int8), [0]]))
-        s, e = np.flatnonzero(d == 1), np.flatnonzero(d == -1)
-        for a, b in zip(s[(e - s) >= min_run], e[(e - s) >= min_run]):
-            out[a:b] = True
+        at = np.flatnonzero(x == rail)  # few samples, unless the channel is clipped
+        # runs of consecutive indices
+        brk = np.flatnonzero(np.diff(at) != 1)
+        s = np.concatenate([[0], brk + 1])
+        e = np.concatenate([brk + 1, [at.size]])
+        for a, b in zip(at[s[(e - s) >= min_run]], at[e[(e - s) >= min_run] - 1]):
+            out[a: b + 1] = True
     return out
 
 
