@@ -194,3 +194,63 @@ def synthesize(recording, spec: RawSpec = RawSpec()) -> RawSimulation:
                        machine=recording.metadata.machine if recording.metadata else "")
     return RawSimulation(raw=raw, truth_t_s=t_rows, truth_speed_rpm=tr["speed_rpm"].to_numpy(float)[rows],
                          truth_z=truth_z, scratch_z=scratch_z, z2=z2s, spec=spec)
+
+
+# --------------------------------------------------------------------------- command-line glue (simulate --raw)
+
+
+def add_raw_options(p) -> None:
+    """The ``simulate --raw`` options (monitor/cli/simulate.py)."""
+    g = p.add_argument_group("raw waveforms (docs/extract.md)")
+    g.add_argument("--raw", metavar="RAW", help="also write raw probe waveforms and a keyphasor of a window of the "
+                   "run: .mcap, .wav, .flac, .tdms or .csv (a channel map NAME.channels.toml goes next to WAV and CSV)")
+    g.add_argument("--raw-window", metavar="START:DURATION", default="0:10",
+                   help="window of the raw waveforms, s after the start (default 0:10)")
+    g.add_argument("--raw-fs", metavar="HZ", type=float, default=25600.0, help="sample rate (default 25600)")
+    g.add_argument("--raw-snr-db", metavar="DB", type=float, default=20.0,
+                   help="probe noise, SNR against the 1x power (default 20)")
+    g.add_argument("--raw-jitter-us", metavar="US", type=float, default=2.0,
+                   help="keyphasor jitter, us rms (default 2)")
+
+
+def check_raw_args(args) -> tuple | None:
+    """The ``--raw-window`` (start, duration) s, checked with the other ``--raw`` options before
+    the simulation runs; None when ``--raw`` is not given."""
+    if not getattr(args, "raw", None):
+        return None
+    from pathlib import Path
+
+    from monitor.io.raw import RAW_SUFFIXES
+
+    if Path(args.raw).suffix.lower() not in RAW_SUFFIXES:
+        raise DataError(f"--raw {args.raw!r}: the file name must end in {', '.join(RAW_SUFFIXES)}")
+    a, sep, b = str(args.raw_window).partition(":")
+    try:
+        t0, dur = float(a), float(b)
+    except ValueError:
+        t0 = dur = float("nan")
+    if not sep or not (np.isfinite(t0) and np.isfinite(dur) and t0 >= 0 and dur > 0):
+        raise DataError(f"--raw-window {args.raw_window!r}: expected START:DURATION in s, START >= 0, DURATION > 0")
+    if not (args.raw_jitter_us >= 0 and args.raw_fs > 0):
+        raise DataError(f"--raw-fs {args.raw_fs:g} must be > 0 and --raw-jitter-us {args.raw_jitter_us:g} >= 0")
+    return t0, dur
+
+
+def raw_from_args(args, recording, seed: int = 0) -> dict | None:
+    """Write the ``--raw`` file of a simulated recording; None when ``--raw`` is not given.
+
+    Returns a JSON-ready summary (path, channels, samples, window, map file)."""
+    window = check_raw_args(args)
+    if window is None:
+        return None
+    from pathlib import Path
+
+    from monitor.io.raw import write_raw
+
+    t0, dur = window
+    rs = synthesize(recording, RawSpec(t_start_s=t0, duration_s=dur, fs_hz=args.raw_fs, snr_db=args.raw_snr_db,
+                                       jitter_s=args.raw_jitter_us * 1e-6, seed=seed))
+    path = Path(args.raw)
+    mp = write_raw(path, rs.raw)
+    return {"raw": str(path), "raw_channels": list(rs.raw.names()), "raw_samples": rs.raw.n_samples,
+            "raw_window_s": [t0, dur], "raw_channel_map": None if mp is None else str(mp)}

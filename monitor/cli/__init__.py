@@ -404,6 +404,7 @@ def _error(message: str) -> None:
 PLUGINS = ("monitor.cli.model_cmd", "monitor.cli.data", "monitor.cli.simulate", "monitor.cli.diagnose", "monitor.cli.replay", "monitor.cli.daemon", "monitor.cli.report",
            "monitor.cli.fleet", "monitor.cli.publish")
 PLUGINS += ("monitor.cli.limit",)  # model limit (issue 19); it imports model_cmd for the "model" group
+PLUGINS += ("monitor.cli.extract", "monitor.cli.plot")  # extract, plot bode|polar (issue 17)
 
 
 def _load_plugins():

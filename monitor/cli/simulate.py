@@ -12,6 +12,7 @@ import math
 import sys
 from pathlib import Path
 
+from monitor.apps.rawsim import add_raw_options, check_raw_args, raw_from_args
 from monitor.cli import CliError, Progress, add_json_option, command, emit_json, warn
 
 
@@ -25,6 +26,7 @@ def _args(p):
     p.add_argument("--seed", type=int, metavar="N", help="override the scenario's seed (noise, jitter, dropouts)")
     p.add_argument("--no-truth", action="store_true", help="leave the ground-truth table out of the MCAP file")
     add_json_option(p)
+    add_raw_options(p)
 
 
 def _check_out(path: Path, what: str, suffixes) -> None:
@@ -71,6 +73,7 @@ def cmd_simulate(args) -> int:
     _check_out(args.output, "-o", (".mcap",))
     if args.csv is not None:
         _check_out(args.csv, "--csv", (".csv",))
+    check_raw_args(args)
     sc = load_scenario(args.scenario)
     if args.seed is not None:
         if args.seed < 0:
@@ -91,6 +94,7 @@ def cmd_simulate(args) -> int:
 
         write_csv(args.csv, rec, layout="long")
         csv_path = str(args.csv)
+    raw = raw_from_args(args, rec, seed=sc.seed)
     size = args.output.stat().st_size
     s = sim.summary
     if args.json:
@@ -101,6 +105,7 @@ def cmd_simulate(args) -> int:
             "messages": n,
             "csv": csv_path,
             "truth": not args.no_truth,
+            **(raw or {}),
         })
         return 0
     out = [
@@ -118,5 +123,8 @@ def cmd_simulate(args) -> int:
         out.append(f"    {_fmt_t(g['t0_s'])}-{_fmt_t(g['t1_s'])}  {spd:>14}  heat: {','.join(g['active']) or 'off':10}"
                    f"  alpha {a_txt:>14}  period {per_txt}")
     out.append(f"  wrote {args.output} ({size / 1e6:.2f} MB, {n} messages)" + (f" and {csv_path}" if csv_path else ""))
+    if raw:
+        out.append(f"  wrote raw waveforms {raw['raw']} ({len(raw['raw_channels'])} channels x {raw['raw_samples']} "
+                   f"samples)" + (f" and its channel map {raw['raw_channel_map']}" if raw["raw_channel_map"] else ""))
     print("\n".join(out))
     return 0

@@ -58,7 +58,7 @@ class KeyphasorEdges:
         return t0_s + self.index / fs_hz
 
 
-def detect_edges(x, *, polarity: str = "auto", hysteresis: float = 0.2, min_pulse_samples: int = 2,
+def detect_edges(x, *, polarity: str = "auto", hysteresis: float = 0.2, min_pulse_samples: int = 1,
                  channel: str = "keyphasor") -> KeyphasorEdges:
     """Find the keyphasor events of a once-per-turn pulse train.
 

@@ -145,3 +145,68 @@ def parse_slow_roll(text: str) -> dict:
             raise ExtractError(f"slow-roll vector {part!r}: expected NAME=AMPLITUDE@PHASE (um pp >= 0, degrees lag)")
         out[name.strip()] = SlowRoll(probe=name.strip(), amplitude_um_pp=a, phase_lag_deg=p % 360.0)
     return out
+
+
+def apply_slow_roll(recording, slow_roll):
+    """A copy of ``recording`` with the slow roll subtracted and recorded in its metadata.
+
+    Parameters
+    ----------
+    recording : records.Recording
+    slow_roll : dict or tuple
+        probe -> :class:`SlowRoll` (given vectors), or a speed window (lo, hi) rpm in which
+        the vectors are measured from the recording itself (:func:`slow_roll_vectors`).
+
+    Returns
+    -------
+    records.Recording
+        Samples compensated (:func:`compensate_samples`); ``metadata.extra["slow_roll"]``
+        holds the vectors used (``SlowRoll.to_dict``).
+
+    Raises
+    ------
+    ExtractError
+        A measured window in which no probe has enough good vectors.
+    """
+    from dataclasses import replace
+
+    from monitor.io.records import Metadata
+
+    s = recording.samples
+    if isinstance(slow_roll, dict):
+        used = dict(slow_roll)
+    else:
+        used = slow_roll_vectors(s["probe"].to_numpy(), s["amplitude_um_pp"].to_numpy(), s["phase_lag_deg"].to_numpy(),
+                                 s["speed_rpm"].to_numpy(), s["quality"].to_numpy(), speed_window_rpm=slow_roll)
+        if not used:
+            lo, hi = slow_roll
+            raise ExtractError(f"slow roll: no probe has 3 good vectors between {lo:g} and {hi:g} rpm "
+                               f"(speeds in the recording: {s['speed_rpm'].min():g}-{s['speed_rpm'].max():g} rpm)")
+    md = recording.metadata or Metadata(machine="")
+    md = replace(md, extra={**md.extra, "slow_roll": {k: v.to_dict() for k, v in used.items()}})
+    return replace(recording, samples=compensate_samples(s, used), metadata=md)
+
+
+def slow_roll_spec(given: str | None = None, window: str | None = None):
+    """The ``slow_roll`` argument of :func:`apply_slow_roll` from the command-line texts
+    ``--slow-roll NAME=AMP@PHASE,...`` or ``--slow-roll-rpm LOW:HIGH``; None when neither."""
+    if given and window:
+        raise ExtractError("give --slow-roll or --slow-roll-rpm, not both")
+    if given:
+        return parse_slow_roll(given)
+    if window:
+        return parse_rpm_range(window, "--slow-roll-rpm")
+    return None
+
+
+def parse_rpm_range(text: str, what: str) -> tuple:
+    """``"LOW:HIGH"`` rpm -> (low, high), 0 <= low < high; ``what`` names the option in the error."""
+    lo, sep, hi = text.partition(":")
+    try:
+        v = (float(lo), float(hi))
+    except ValueError:
+        v = None
+    if not sep or v is None or not (0 <= v[0] < v[1]):
+        raise ExtractError(f"{what} {text!r}: expected LOW:HIGH rpm with 0 <= LOW < HIGH")
+    return v
+
