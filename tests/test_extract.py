@@ -147,7 +147,7 @@ def test_rising_pulses_and_explicit_polarity():
 def run_up():
     sc = parse_scenario({
         "scenario": {"name": "raw_run_up", "machine": "demo_sr", "start": "2026-03-01T10:00:00Z", "duration": 100},
-        "sampling": {"interval_s": 1, "truth_interval_s": 0.25, "min_speed_rpm": 10},
+        "sampling": {"interval_s": 1, "truth_interval_s": 0.25, "min_speed_rpm": 10, "ramp_step_rpm": 10},
         "unbalance": [{"z": 0.5, "me_kg_m": 0.5, "angle_deg": 0}],
         "schedule": [{"t": 0, "speed_rpm": 300}, {"t": 20, "speed_rpm": 3600, "ramp_s": 60}],
         "probes": {"names": ["DE X", "DE Y", "NDE X"], "runout": [3.0, 40.0]},
