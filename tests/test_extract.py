@@ -273,3 +273,42 @@ def test_bad_settings():
             extract([ProbeSignal(name="X", data=x)], _notch(th), FS, **kw)
     with pytest.raises(ExtractError, match="sample rate"):
         extract([ProbeSignal(name="X", data=x)], _notch(th), 0.0)
+
+
+def test_apply_slow_roll_to_a_recording(run_up):
+    from monitor.extract.slowroll import apply_slow_roll, slow_roll_spec
+
+    rec = apply_slow_roll(run_up, slow_roll_spec(window="250:350"))
+    sr = rec.metadata.extra["slow_roll"]
+    assert set(sr) == {"DE X", "DE Y", "NDE X"} and sr["DE X"]["source"] == "measured 250-350 rpm"
+    s0, s1 = run_up.samples, rec.samples
+    z0 = 0.5 * s0["amplitude_um_pp"] * np.exp(-1j * np.deg2rad(s0["phase_lag_deg"]))
+    z1 = 0.5 * s1["amplitude_um_pp"] * np.exp(-1j * np.deg2rad(s1["phase_lag_deg"]))
+    for p, v in sr.items():
+        m = (s0["probe"] == p).to_numpy()
+        z_sr = 0.5 * v["amplitude_um_pp"] * np.exp(-1j * np.deg2rad(v["phase_lag_deg"]))
+        np.testing.assert_allclose(z1[m], z0[m] - z_sr, atol=1e-9)
+    assert "slow_roll" not in run_up.metadata.extra  # the input is not changed
+    given = apply_slow_roll(run_up, slow_roll_spec(given="DE X=3@40"))
+    assert given.metadata.extra["slow_roll"]["DE X"]["source"] == "given"
+    with pytest.raises(ExtractError, match="no probe has 3 good vectors between 5000 and 6000 rpm"):
+        apply_slow_roll(run_up, (5000.0, 6000.0))
+    with pytest.raises(ExtractError, match="not both"):
+        slow_roll_spec("DE X=3@40", "1:2")
+
+
+def test_the_core_imports_only_io_numpy_scipy():
+    """monitor/extract is pure numerics: numpy, scipy, the standard library and monitor.io."""
+    import ast
+    import sys
+    from pathlib import Path
+
+    allowed = {"numpy", "scipy", "monitor", "__future__"} | set(sys.stdlib_module_names)
+    for f in (Path(__file__).resolve().parents[1] / "monitor" / "extract").glob("*.py"):
+        for node in ast.walk(ast.parse(f.read_text())):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module] if isinstance(node, ast.ImportFrom) and node.level == 0 else [])
+            for n in names:
+                assert n.split(".")[0] in allowed, f"{f.name} imports {n}"
+                if n.startswith("monitor."):
+                    assert n.startswith(("monitor.io", "monitor.extract")), f"{f.name} imports {n}"
