@@ -174,3 +174,21 @@ def test_sample_rate_too_low_is_flagged(sim, capsys, tmp_path):
     assert "every vector is flagged" in err
     rec = read_mcap(tmp_path / "v.mcap")
     assert set(rec.samples["quality"]) == {"bad"}
+
+
+def test_replay_and_report_with_slow_roll(sim, capsys, tmp_path):
+    """Extracted vectors replay; the slow roll is subtracted and recorded in the output metadata."""
+    assert run(capsys, "extract", sim / "raw.wav", "-o", tmp_path / "v.mcap", "--per-revs", "8")[0] == 0
+    code, out, err = run(capsys, "replay", tmp_path / "v.mcap", "--out", tmp_path / "out", "--no-rrd",
+                         "--no-diagnosis", "--slow-roll-rpm", "250:350", "--json")
+    assert code == 0, err
+    assert json.loads(out)["n_samples"] > 100
+    rec = read_mcap(tmp_path / "out" / "v.replay.mcap")
+    assert set(rec.metadata.extra["slow_roll"]) == {"DE X", "NDE X"}
+    assert rec.samples[rec.samples["speed_rpm"] < 350]["amplitude_um_pp"].max() < 0.5
+    code, out, err = run(capsys, "report", tmp_path / "v.mcap", "-o", tmp_path / "r.html", "--no-whatif",
+                         "--campbell-points", "0", "--slow-roll", "DE X=3@40", "--json")
+    assert code == 0, err
+    assert any(w.startswith("slow roll subtracted: DE X 3 um pp at 40.0 deg (given)") for w in json.loads(out)["warnings"])
+    code, out, err = run(capsys, "replay", tmp_path / "v.mcap", "--out", tmp_path / "out", "--slow-roll-rpm", "9000:9100")
+    assert code == 2 and "no probe has 3 good vectors between 9000 and 9100 rpm" in err

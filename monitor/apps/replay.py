@@ -87,6 +87,7 @@ def replay(
     rrd: bool = True,
     diagnose=True,
     progress=None,
+    slow_roll=None,
 ) -> ReplayResult:
     """Run tracker and diagnosis over ``recording`` as if live.
 
@@ -102,10 +103,18 @@ def replay(
         Replay at ``pace`` times real time (sleeping between samples); None: as fast as
         possible.
     progress : callable(done, total), optional
+    slow_roll : dict or (float, float), optional
+        Slow-roll vectors subtracted from every sample (``monitor.extract.slowroll.apply_slow_roll``:
+        probe -> SlowRoll, or a speed window in rpm to measure them in); recorded in the output
+        metadata (``extra.slow_roll``).
     """
     t_start = time.perf_counter()
     path = Path(recording)
     rec = read_any(path)
+    if slow_roll is not None:
+        from monitor.extract.slowroll import apply_slow_roll
+
+        rec = apply_slow_roll(rec, slow_roll)
     meta = rec.metadata or Metadata(machine=str(machine or ""))
     machine_name = str(machine or meta.machine or "")
     probes = tuple(meta.probe_names()) or tuple(dict.fromkeys(rec.samples["probe"]))

@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from monitor.cli import CliError, Progress, add_json_option, command, emit_json
+from monitor.cli.extract import add_slow_roll_options, slow_roll_from_args
 
 ROOT = Path(__file__).resolve().parents[2]  # the repository (monitor/cli/replay.py -> .)
 DEFAULT_RECORDING = ROOT / "recordings" / "paper_test_3600rpm.mcap"
@@ -38,6 +39,7 @@ def _args(p):
                    help="log an estimate every S seconds of recording time and at every state change (default 60)")
     p.add_argument("--no-rrd", action="store_true", help="skip the rerun recording")
     p.add_argument("--no-diagnosis", action="store_true", help="skip the diagnosis")
+    add_slow_roll_options(p)
     add_json_option(p)
 
 
@@ -57,7 +59,8 @@ def cmd_replay(args) -> int:
         raise CliError(f"--estimate-every {args.estimate_every}: must be > 0 seconds")
     with Progress(f"replay {rec.name}") as prog:
         res = replay(rec, machine=args.machine, out_dir=args.out, pace=args.speed, rrd=not args.no_rrd,
-                     diagnose=not args.no_diagnosis, estimate_every_s=args.estimate_every, progress=prog)
+                     diagnose=not args.no_diagnosis, estimate_every_s=args.estimate_every, progress=prog,
+                     slow_roll=slow_roll_from_args(args))
     if args.json:
         emit_json("spiralwatch.replay/1", res.to_dict())
     else:

@@ -13,6 +13,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from monitor.cli import CliError, add_json_option, command, emit_json
+from monitor.cli.extract import add_slow_roll_options, slow_roll_from_args
 
 
 def _args(p):
@@ -30,6 +31,7 @@ def _args(p):
                    help="speeds of the Campbell diagram, 0 to 1.5 x rated (default 36; 0 skips it)")
     p.add_argument("--pdf", action="store_true",
                    help="also print the report to REPORT.pdf with headless Chromium (error if none is installed)")
+    add_slow_roll_options(p)
     add_json_option(p)
 
 
@@ -70,7 +72,8 @@ def cmd_report(args) -> int:
     else:
         mods = []
     rep = build_report(args.recording, args.machine, modifications=mods, default_whatif=not args.no_whatif,
-                       campbell_points=args.campbell_points, progress=_stderr_progress())
+                       campbell_points=args.campbell_points, progress=_stderr_progress(),
+                       slow_roll=slow_roll_from_args(args))
     write_report(rep, out)
     pdf = print_pdf(out, out.with_suffix(".pdf"), chromium=chromium) if args.pdf else None
     if args.json:
