@@ -121,6 +121,16 @@ def compensate(probe, amplitude_um_pp, phase_lag_deg, slow_roll: dict):
     return polar(z)
 
 
+def compensate_sample(sample, slow_roll: dict):
+    """One ``records.Sample`` with its probe's slow-roll vector subtracted (unchanged without one)."""
+    sr = slow_roll.get(sample.probe)
+    if sr is None:
+        return sample
+    from monitor.io.records import Sample
+
+    return Sample.from_phasor(sample.t, sample.probe, sample.z - sr.z, sample.speed_rpm, sample.quality)
+
+
 def compensate_samples(samples, slow_roll: dict):
     """A copy of a sample DataFrame (``records.SAMPLE_COLUMNS``) with the slow roll subtracted."""
     out = samples.copy()

@@ -47,6 +47,7 @@ class MachineConfig:
     probe_info: tuple  # ProbeInfo of the probes (machine-file geometry when known)
     tracker: dict
     tracker_class: str = DEFAULT_TRACKER
+    slow_roll: dict = field(default_factory=dict)  # probe -> monitor.extract.slowroll.SlowRoll, subtracted
 
 
 @dataclass(frozen=True)
@@ -243,7 +244,7 @@ def _tracker_check(cls_path: str, options: dict, probes: tuple, where: str):
 
 def _parse_machine(d, i, base: Path, src: str):
     where = f"{src}, [[machine]] #{i + 1}"
-    _check_keys(d, where, {"name", "machine_file", "probes", "tracker", "tracker_class"})
+    _check_keys(d, where, {"name", "machine_file", "probes", "tracker", "tracker_class", "slow_roll"})
     name = _get(d, "name", where, "str")
     where = f"{src}, [[machine]] #{i + 1} {name!r}"
     mfile = _get(d, "machine_file", where, "str", None)
@@ -268,8 +269,18 @@ def _parse_machine(d, i, base: Path, src: str):
     tracker = dict(_get(d, "tracker", where, "table", {}))
     cls_path = _get(d, "tracker_class", where, "str", DEFAULT_TRACKER)
     _tracker_check(cls_path, tracker, probes, where + ", [machine.tracker]")
+    slow = {}
+    if "slow_roll" in d:
+        from monitor.extract.slowroll import parse_slow_roll
+
+        try:
+            slow = parse_slow_roll(_get(d, "slow_roll", where, "str"))
+        except SpiralwatchError as err:
+            _fail(where, f"slow_roll: {err}")
+        if set(slow) - set(probes):
+            _fail(where, f"slow_roll: probe {sorted(set(slow) - set(probes))[0]!r} is not one of {', '.join(probes)}")
     return MachineConfig(name=name, machine_file=mfile, probes=tuple(probes), probe_info=infos, tracker=tracker,
-                         tracker_class=cls_path)
+                         tracker_class=cls_path, slow_roll=slow)
 
 
 def parse_config(data: dict, *, base: Path | str = ".", source: str = "<config>") -> DaemonConfig:

@@ -52,6 +52,7 @@ from monitor.apps.daemon.errors import DaemonConfigError, DaemonError
 from monitor.apps.daemon.health import HttpServer, Metrics, rss_bytes
 from monitor.apps.daemon.machine import MachineRuntime
 from monitor.apps.daemon.outputs import RerunSink, RollingMcap, _finite
+from monitor.extract.slowroll import compensate_sample
 from monitor.apps.daemon.ratelimit import RejectLog
 from monitor.io.mcapfile import ReadCounter, iter_messages
 from monitor.io.recover import recover_mcap
@@ -452,6 +453,8 @@ class Daemon:
             self._alarm(mr, a, s.t)
 
     def _accept(self, mr: MachineRuntime, s: Sample) -> None:
+        if mr.cfg.slow_roll:  # subtracted before tracking and recording (docs/daemon.md)
+            s = compensate_sample(s, mr.cfg.slow_roll)
         mr.accepted += 1
         self._track(mr, s, live=True)
         now = time.time()

@@ -86,7 +86,9 @@ class RollingMcap:
         tmp = self.dir / f".{final.name}.tmp"
         md = Metadata(machine=self.machine.name, probes=self.machine.probe_info, source="spiralwatch daemon",
                       description=f"live recording of {self.machine.name}, file {seq}",
-                      extra={"machine_file": self.machine.machine_file, "file_seq": seq})
+                      extra={"machine_file": self.machine.machine_file, "file_seq": seq,
+                             **({"slow_roll": {k: v.to_dict() for k, v in self.machine.slow_roll.items()}}
+                                if self.machine.slow_roll else {})})
         sink = McapSink(tmp, md, compression=self.cfg.compression, chunk_size=self.cfg.chunk_size,
                         flush_interval_s=None)
         self.results = ResultLog(sink, machine=self.machine.name)
