@@ -476,8 +476,13 @@ def _read_csv(path: Path, cmap: ChannelMap) -> RawRecording:
         line_no = i + 2 + body.index(rows[k])
         raise DataError(f"{path}: row {line_no} has {widths[k]} fields, the header has {len(header)}: "
                         f"channels of a recording must be equally long")
+    import io
+
+    import pandas as pd
+
     try:
-        arr = np.array([r.split(delim) for r in rows], dtype=float)
+        arr = pd.read_csv(io.StringIO("\n".join(rows)), sep=delim, header=None, dtype=float, engine="c",
+                          na_filter=False).to_numpy()
     except ValueError as err:
         raise DataError(f"{path}: a cell is not a number ({err})") from err
     tcol = [j for j, n in enumerate(names) if n.lower() in _TIME_NAMES]
@@ -529,7 +534,7 @@ def _read_mcap(path: Path, cmap: ChannelMap) -> RawRecording:
             arr = [np.asarray(d, float) for d in data]
         except (KeyError, TypeError, ValueError) as err:
             raise DataError(f"{where}: malformed ({type(err).__name__}: {err})") from err
-        if len(arr) != len(meta) or len({a.size for a in arr}) > 1:
+        if len(arr) != len(meta) or len({a.shape for a in arr}) > 1 or any(a.ndim != 1 for a in arr):
             raise DataError(f"{where}: {len(meta)} channels but data of lengths {[a.size for a in arr]}")
         if fs is None:
             fs, t_first, ch_meta = f_b, t_b, meta
