@@ -11,17 +11,11 @@ import pytest
 from monitor.apps.daemon import config as dconfig
 from monitor.apps.daemon import core as dm
 from monitor.io.mcapfile import read_mcap
+from test_daemon import _inproc_config
 
 
 def _cfg(tmp_path, slow_roll):
-    (tmp_path / "d.toml").write_text(f"""
-[daemon]
-checkpoint_dir = "state"
-flush_interval_s = 0.05
-checkpoint_interval_s = 0.2
-[limits]
-machine_rate = 0
-connection_rate = 0
+    return _inproc_config(tmp_path, f"""
 [[machine]]
 name = "TG1"
 probes = ["X", "Y"]
@@ -32,7 +26,6 @@ port = 0
 [sinks.mcap]
 dir = "rec"
 """)
-    return dconfig.load_config(tmp_path / "d.toml")
 
 
 def test_daemon_subtracts_and_records_the_slow_roll(tmp_path):
