@@ -119,6 +119,7 @@ def cmd_extract(args) -> int:
         raise CliError(f"--per-revs {args.per_revs} must be >= 1")
     if args.sensitivity is not None and not args.sensitivity > 0:
         raise CliError(f"--sensitivity {args.sensitivity:g} mV/um must be > 0")
+    spec = slow_roll_from_args(args)  # errors before the long part
     map_path = args.channels
     if map_path is None and sidecar_map(args.raw).is_file():
         map_path = sidecar_map(args.raw)
@@ -172,7 +173,6 @@ def cmd_extract(args) -> int:
         "block_idx": np.tile(np.arange(n), P), "probe_idx": np.repeat(np.arange(P), n)})
     df = df.sort_values(["t_s", "probe_idx"], kind="stable").reset_index(drop=True)
     rec = Recording(samples=df, metadata=_metadata(raw, args, machine_probes, ex.diagnostics))
-    spec = slow_roll_from_args(args)
     if isinstance(spec, dict):
         unknown = sorted(set(spec) - {p.probe for p in ex.probes})
         if unknown:
