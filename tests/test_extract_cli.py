@@ -189,6 +189,8 @@ def test_replay_and_report_with_slow_roll(sim, capsys, tmp_path):
     code, out, err = run(capsys, "report", tmp_path / "v.mcap", "-o", tmp_path / "r.html", "--no-whatif",
                          "--campbell-points", "0", "--slow-roll", "DE X=3@40", "--json")
     assert code == 0, err
-    assert any(w.startswith("slow roll subtracted: DE X 3 um pp at 40.0 deg (given)") for w in json.loads(out)["warnings"])
+    assert "slow roll subtracted: DE X 3 um pp at 40.0 deg (given)" in err
+    js = json.loads(out)
+    assert js["slow_roll"]["DE X"]["amplitude_um_pp"] == 3.0 and js["recording"] == str(tmp_path / "v.mcap")
     code, out, err = run(capsys, "replay", tmp_path / "v.mcap", "--out", tmp_path / "out", "--slow-roll-rpm", "9000:9100")
     assert code == 2 and "no probe has 3 good vectors between 9000 and 9100 rpm" in err

@@ -8,7 +8,9 @@ MCAP output also carries 2x, gap and quality flags on ``/vibration/extract``.
 
 from __future__ import annotations
 
+import tempfile
 from collections import Counter
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -77,6 +79,29 @@ def slow_roll_from_args(args):
     from monitor.extract.slowroll import slow_roll_spec
 
     return slow_roll_spec(getattr(args, "slow_roll", None), getattr(args, "slow_roll_rpm", None))
+
+
+@contextmanager
+def slow_roll_recording(path, spec):
+    """``(path, {})``, or with a slow roll (``slow_roll_from_args``) a temporary MCAP copy of the
+    recording with it subtracted (``apply_slow_roll``), named like ``path`` so that reports and
+    outputs keep the name, and the vectors used (also in ``extra.slow_roll`` of its metadata).
+    A notice names them on stderr."""
+    if spec is None:
+        yield path, {}
+        return
+    from monitor.extract.slowroll import apply_slow_roll
+    from monitor.io.csvfile import read_any
+    from monitor.io.mcapfile import write_mcap
+
+    rec = apply_slow_roll(read_any(path), spec)
+    used = rec.metadata.extra["slow_roll"]
+    warn("slow roll subtracted: " + "; ".join(f"{k} {v['amplitude_um_pp']:.3g} um pp at {v['phase_lag_deg']:.1f} deg "
+                                               f"({v['source']})" for k, v in used.items()))
+    with tempfile.TemporaryDirectory(prefix="spiralwatch-slowroll-") as d:
+        out = Path(d) / (Path(path).stem + ".mcap")
+        write_mcap(out, rec.samples, events=rec.events, metadata=rec.metadata, truth=rec.truth)
+        yield out, used
 
 
 def _metadata(raw, args, machine_probes, diag):

@@ -13,7 +13,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from monitor.cli import CliError, add_json_option, command, emit_json
-from monitor.cli.extract import add_slow_roll_options, slow_roll_from_args
+from monitor.cli.extract import add_slow_roll_options, slow_roll_from_args, slow_roll_recording
 
 
 def _args(p):
@@ -71,14 +71,14 @@ def cmd_report(args) -> int:
         mods = [load_modification(w) for w in args.whatif]  # errors before the long replay
     else:
         mods = []
-    rep = build_report(args.recording, args.machine, modifications=mods, default_whatif=not args.no_whatif,
-                       campbell_points=args.campbell_points, progress=_stderr_progress(),
-                       slow_roll=slow_roll_from_args(args))
+    with slow_roll_recording(args.recording, slow_roll_from_args(args)) as (recording, slow_roll):
+        rep = build_report(recording, args.machine, modifications=mods, default_whatif=not args.no_whatif,
+                           campbell_points=args.campbell_points, progress=_stderr_progress())
     write_report(rep, out)
     pdf = print_pdf(out, out.with_suffix(".pdf"), chromium=chromium) if args.pdf else None
     if args.json:
         emit_json(SCHEMA, {"html": str(out), "pdf": str(pdf) if pdf else None, "bytes": out.stat().st_size,
-                           **rep.to_dict()})
+                           **rep.to_dict(), "recording": str(args.recording), "slow_roll": slow_roll})
     else:
         print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB, {rep.figures} figures, {rep.seconds:.0f} s)"
               + (f" and {pdf}" if pdf else ""))

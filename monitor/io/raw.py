@@ -382,7 +382,7 @@ def read_raw(path, cmap: ChannelMap | None = None) -> RawRecording:
         raw = readers[suf](path, cmap)
     except DataError:
         raise
-    except (OSError, ValueError, KeyError, TypeError, IndexError, RuntimeError, UnicodeDecodeError) as err:
+    except Exception as err:  # noqa: BLE001 - whatever a third-party parser raises on a corrupt file
         raise DataError(f"{str(path)!r}: not a readable {suf[1:].upper()} file ({type(err).__name__}: {err})") from err
     if cmap.sample_rate_hz is not None and suf != ".csv":
         raw = replace(raw, sample_rate_hz=cmap.sample_rate_hz)

@@ -279,7 +279,7 @@ def _stage(progress, text):
 
 
 def build_report(recording, machine=None, *, modifications=(), default_whatif=True, campbell_points=36,
-                 progress=None, slow_roll=None, _compute_only=False) -> Report:
+                 progress=None, _compute_only=False) -> Report:
     """Build the HTML report of ``recording`` (MCAP or CSV).
 
     Parameters
@@ -293,9 +293,6 @@ def build_report(recording, machine=None, *, modifications=(), default_whatif=Tr
         Speeds of the Campbell diagram (0 to 1.5 x rated).
     progress : callable(str), optional
         Called with a stage name.
-    slow_roll : dict or (float, float), optional
-        Slow roll subtracted before everything (``monitor.extract.slowroll.apply_slow_roll``);
-        the vectors used are listed in the report's warnings.
     """
     import model
     from monitor.apps.replay import replay
@@ -322,16 +319,9 @@ def build_report(recording, machine=None, *, modifications=(), default_whatif=Tr
     if not mods and default_whatif:
         mods.append(parse_modification(DEFAULT_WHATIF, "default study"))
     rec = read_any(path)
-    warnings = []
-    if slow_roll is not None:
-        from monitor.extract.slowroll import apply_slow_roll
-
-        rec = apply_slow_roll(rec, slow_roll)
-        warnings.append("slow roll subtracted: " + "; ".join(
-            f"{k} {v['amplitude_um_pp']:.3g} um pp at {v['phase_lag_deg']:.1f} deg ({v['source']})"
-            for k, v in rec.metadata.extra["slow_roll"].items()))
     meta = rec.metadata
     spec = machine or (meta.machine if meta is not None and meta.machine else None)
+    warnings = []
     system = None
     if spec:
         _stage(progress, "machine")
@@ -342,7 +332,7 @@ def build_report(recording, machine=None, *, modifications=(), default_whatif=Tr
         warnings.append("no machine given and none in the recording's metadata: no diagnosis, stability chart, "
                         "Campbell diagram or what-ifs (give --machine)")
     _stage(progress, "replay")
-    res = replay(path, machine=spec, out_dir=None, rrd=False, diagnose=False, slow_roll=slow_roll)
+    res = replay(path, machine=spec, out_dir=None, rrd=False, diagnose=False)
     _stage(progress, "spiral fits")
     obs, rows, t_ref = observations_from_recording(rec)
     t, Z, probes, speed = phasor_table(rec.samples)
