@@ -180,10 +180,10 @@ def polar_figure(recording, *, probes=None, system=None, critical_speeds=None, r
         for nc, whirl in crit:
             if len(rpm):
                 i = int(np.argmin(np.abs(rpm - nc)))
-                ax.plot(th[i], r[i], "x", color="crimson", ms=7, label=f"model critical {nc:.0f} rpm")
-        ax.set_title(f"{name}", fontsize=9)
-        if crit:
-            ax.legend(fontsize=6, loc="lower left", bbox_to_anchor=(-0.1, -0.15))
+                ax.plot(th[i], r[i], "x", color="crimson", ms=7)
+                ax.annotate(f"{nc:.0f}", (th[i], r[i]), fontsize=6, color="crimson", xytext=(3, -8),
+                            textcoords="offset points")
+        ax.set_title(f"{name}" + ("  (x: model 1x critical speeds, rpm)" if crit and k == 0 else ""), fontsize=9)
         fig.colorbar(sc, ax=ax, shrink=0.6, pad=0.1, label="rpm")
     note = f"Bently: 0 deg at the probe, lag drawn against {rotation} rotation; um pp"
     if axes is not None:
