@@ -52,8 +52,8 @@ from monitor.apps.daemon.errors import DaemonConfigError, DaemonError
 from monitor.apps.daemon.health import HttpServer, Metrics, rss_bytes
 from monitor.apps.daemon.machine import MachineRuntime
 from monitor.apps.daemon.outputs import RerunSink, RollingMcap, _finite
-from monitor.extract.slowroll import compensate_sample
 from monitor.apps.daemon.ratelimit import RejectLog
+from monitor.extract.slowroll import compensate_sample
 from monitor.io.mcapfile import ReadCounter, iter_messages
 from monitor.io.recover import recover_mcap
 from monitor.io.records import EVENT_KINDS, QUALITY, TOPIC_EVENTS, TOPIC_VECTORS, Event, Sample
