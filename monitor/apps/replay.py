@@ -121,6 +121,7 @@ def replay(
     spawn: bool = False,
     on_alarm=None,
     orientation: str = "bently",
+    slow_roll=None,
 ) -> ReplayResult:
     """Run tracker and diagnosis over ``recording`` as if live.
 
@@ -144,10 +145,18 @@ def replay(
         Called with each alarm when the tracker raises it.
     orientation : {"bently", "fixed"}
         Polar orientation in rerun (:mod:`monitor.sinks.polar`).
+    slow_roll : dict or (float, float), optional
+        Slow-roll vectors subtracted from every sample (``monitor.extract.slowroll.apply_slow_roll``:
+        probe -> SlowRoll, or a speed window in rpm to measure them in); recorded in the output
+        metadata (``extra.slow_roll``).
     """
     t_start = time.perf_counter()
     path = Path(recording)
     rec = read_any(path)
+    if slow_roll is not None:
+        from monitor.extract.slowroll import apply_slow_roll
+
+        rec = apply_slow_roll(rec, slow_roll)
     meta = rec.metadata or Metadata(machine=str(machine or ""))
     machine_name = str(machine or meta.machine or "")
     probes = tuple(meta.probe_names()) or tuple(dict.fromkeys(rec.samples["probe"]))

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from monitor.cli import CliError, Progress, add_json_option, command, emit_json
+from monitor.cli.extract import add_slow_roll_options, slow_roll_from_args
 
 ROOT = Path(__file__).resolve().parents[2]  # the repository (monitor/cli/replay.py -> .)
 DEFAULT_RECORDING = ROOT / "recordings" / "paper_test_3600rpm.mcap"
@@ -49,6 +50,7 @@ def _args(p):
                    help="polar orientation in rerun: bently = 0 deg lag at the probe, lag against rotation "
                         "(default); fixed = 0 deg on +x, lag clockwise")
     p.add_argument("--no-diagnosis", action="store_true", help="skip the diagnosis")
+    add_slow_roll_options(p)
     add_json_option(p)
 
 
@@ -80,7 +82,8 @@ def cmd_replay(args) -> int:
         res = replay(rec, machine=args.machine, out_dir=args.out, pace=args.speed, rrd=not args.no_rrd,
                      diagnose=not args.no_diagnosis, estimate_every_s=args.estimate_every,
                      progress=None if live else prog, viewer_url=args.connect, spawn=args.spawn,
-                     on_alarm=on_alarm if live else None, orientation=args.polar)
+                     on_alarm=on_alarm if live else None, orientation=args.polar,
+                     slow_roll=slow_roll_from_args(args))
     if args.json:
         emit_json("spiralwatch.replay/1", res.to_dict())
     else:

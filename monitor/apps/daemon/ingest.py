@@ -17,6 +17,7 @@ from datetime import datetime, timezone
 
 from monitor.apps.daemon.machine import MachineRuntime
 from monitor.apps.daemon.outputs import _finite
+from monitor.extract.slowroll import compensate_sample
 from monitor.io.records import EVENT_KINDS, QUALITY, Event, Sample
 
 log = logging.getLogger("spiralwatch.daemon")
@@ -264,6 +265,8 @@ class Ingest:
             self._alarm(mr, a, s.t)
 
     def _accept(self, mr: MachineRuntime, s: Sample) -> None:
+        if mr.cfg.slow_roll:  # subtracted before tracking and recording (docs/daemon.md)
+            s = compensate_sample(s, mr.cfg.slow_roll)
         mr.accepted += 1
         self._track(mr, s, live=True)
         now = time.time()
