@@ -251,6 +251,8 @@ class RotorSystem:
             def band(mat):
                 coo = mat.tocoo()
                 i, j = inv[coo.row], inv[coo.col]
+                if coo.nnz and np.max(np.abs(i - j)) > bw:  # band_layout covers every stored entry
+                    raise SolverError(f"{self.name}: a matrix entry lies outside the band layout")
                 ab = np.zeros((rows, n), complex)
                 np.add.at(ab, (kl + ku + i - j, j), coo.data)
                 return ab
@@ -272,22 +274,42 @@ class RotorSystem:
             }
         return self._banded["bands"]
 
+    def sparsity_pattern(self) -> sp.csr_matrix:
+        """Symmetric 0/1 pattern of every entry any system matrix stores or a table adds.
+
+        Built from the stored positions, not the values: an entry that is stored but
+        happens to be zero (equal neighbouring elements cancel exactly in K) still needs
+        a place in the band, and a table block holds a zero at one speed and not at the
+        next.
+        """
+        rows, cols = [], []
+        for mat in (self.M, self.G, self.K0, self.C0, self.K_R):
+            coo = mat.tocoo()
+            rows.append(coo.row), cols.append(coo.col)
+        for t in self.tables:
+            rows.append(np.repeat(t.dofs, len(t.dofs))), cols.append(np.tile(t.dofs, len(t.dofs)))
+        r = np.concatenate(rows + cols + [np.arange(self.n)])
+        c = np.concatenate(cols + rows + [np.arange(self.n)])
+        pattern = sp.csr_matrix((np.ones(len(r)), (r, c)), shape=(self.n, self.n))
+        pattern.data[:] = 1.0
+        return pattern
+
     def band_layout(self):
-        """Cached (permutation, kl, ku) that makes every system matrix banded."""
+        """Cached (permutation, bandwidth) that makes every system matrix banded.
+
+        ``perm[k]`` is the DOF stored at banded position k; every stored entry (i, j) of
+        M, G, K0, C0, K_R and every table block satisfies |inv[i] - inv[j]| <= bandwidth
+        (inv the inverse permutation). Reverse Cuthill-McKee on :meth:`sparsity_pattern`,
+        or the natural order when that is as narrow (rotor DOFs are).
+        """
         if "perm" not in self._banded:
-            pattern = abs(self.M) + abs(self.G) + abs(self.K0) + abs(self.C0) + abs(self.K_R)
-            for t in self.tables:
-                r = np.repeat(t.dofs, len(t.dofs))
-                c = np.tile(t.dofs, len(t.dofs))
-                pattern = pattern + sp.csr_matrix((np.ones(len(r)), (r, c)), shape=(self.n, self.n))
-            pattern = (pattern + pattern.T).tocsr()
+            pattern = self.sparsity_pattern()
             perm = np.asarray(reverse_cuthill_mckee(pattern, symmetric_mode=True))
-            # keep the natural order when it is already as narrow (rotor DOFs are)
             coo = pattern.tocoo()
-            nat = int(np.max(np.abs(coo.row - coo.col))) if coo.nnz else 0
+            nat = int(np.max(np.abs(coo.row - coo.col)))
             inv = np.empty_like(perm)
             inv[perm] = np.arange(len(perm))
-            rcm = int(np.max(np.abs(inv[coo.row] - inv[coo.col]))) if coo.nnz else 0
+            rcm = int(np.max(np.abs(inv[coo.row] - inv[coo.col])))
             if nat <= rcm:
                 perm, bw = np.arange(self.n), nat
             else:
