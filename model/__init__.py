@@ -60,14 +60,9 @@ def load_rotor(spec) -> Rotor:
     path = _resolve(spec)
     if path.suffix == ".npz":
         raise MachineFileError(f"{path}: a matrix file has no FE description; use load_machine")
-    import tomllib
+    from .tomlio import read_toml
 
-    try:
-        head = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as err:
-        raise MachineFileError(f"{path}: not valid TOML: {err}") from err
-    except (OSError, UnicodeDecodeError) as err:
-        raise MachineFileError(f"cannot read {path}: {err}") from err
+    head = read_toml(path, "machine file")
     if "ross_version" in head or any(k.startswith("ShaftElement_") for k in head):
         from .ross import read_ross
 

@@ -21,7 +21,7 @@ from __future__ import annotations
 import bisect
 import difflib
 import math
-import tomllib
+import reprlib
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -29,6 +29,8 @@ import numpy as np
 
 from .errors import MachineFileError
 from .ross import read_ross
+from .system import MAX_LENGTH, MAX_NODES
+from .tomlio import read_toml
 from .rotor import (
     COEFFS, MASS_COEFFS, Bearing, Disk, HotSpotSeat, Material, Pedestal, Probe, Rotor, ShaftSegment,
 )
@@ -38,6 +40,7 @@ MERGE_TOL = 1e-9
 
 DEFAULT_MAX_ELEMENT_LENGTH = 0.1
 """Default ``[mesh] max_element_length`` (m)."""
+
 
 DEFAULT_ALPHA_TH = 12e-6
 """Default thermal expansion coefficient of a material (1/K)."""
@@ -74,11 +77,16 @@ PROBE_KEYS = ("name", "z", "angle_deg", "kind", "target", "bearing")
 NATIVE_ONLY = ("materials", "mesh", "shaft", "disk", "point_mass", "bearing", "seal")
 
 
+_SHORT = reprlib.Repr()
+_SHORT.maxstring = _SHORT.maxother = 60
+_SHORT.maxlist, _SHORT.maxdict, _SHORT.maxlevel = 6, 4, 2
+
+
 def _fmt(val) -> str:
-    """A value as the user would have written it (floats in short form)."""
+    """A value as the user would have written it (floats in short form, long values cut)."""
     if isinstance(val, float):
         return f"{val:.6g}"
-    return repr(val)
+    return _SHORT.repr(val)
 
 
 class _Table:
@@ -103,7 +111,7 @@ class _Table:
             if key not in allowed:
                 close = difflib.get_close_matches(key, allowed, n=1)
                 hint = f" (did you mean {close[0]!r}?)" if close else ""
-                raise self.error(f"unknown key {key!r}{hint}; allowed keys: {', '.join(allowed)}")
+                raise self.error(f"unknown key {_fmt(key)}{hint}; allowed keys: {', '.join(allowed)}")
 
     def raw(self, key, default=_REQUIRED):
         """The value of ``key`` as read; ``default`` when absent (error if required)."""
@@ -117,9 +125,9 @@ class _Table:
         """``val`` (read from ``key``) as a finite float."""
         label = label or key
         if isinstance(val, bool) or not isinstance(val, (int, float)):
-            raise self.error(f"{label}={val!r} must be a number")
+            raise self.error(f"{label}={_fmt(val)} must be a number")
         if not math.isfinite(val):
-            raise self.error(f"{label}={val!r} must be finite")
+            raise self.error(f"{label}={_fmt(val)} must be finite")
         return float(val)
 
     def check_bounds(self, key, val, gt=None, ge=None, lt=None, label=None, suffix=""):
@@ -139,22 +147,26 @@ class _Table:
             return val
         val = self.as_number(key, val)
         self.check_bounds(key, val, gt=gt, ge=ge, lt=lt)
+        if _UNITS.get(key) == "m" and abs(val) > MAX_LENGTH:
+            raise self.error(f"{key}={_fmt(val)} m is beyond the {_fmt(MAX_LENGTH)} m any machine dimension may have")
         return val
 
-    def integer(self, key, default=_REQUIRED, *, ge=None):
+    def integer(self, key, default=_REQUIRED, *, ge=None, le=None):
         val = self.raw(key, default)
         if key not in self.data:
             return val
         if isinstance(val, bool) or not isinstance(val, int):
-            raise self.error(f"{key}={val!r} must be an integer")
+            raise self.error(f"{key}={_fmt(val)} must be an integer")
         self.check_bounds(key, val, ge=ge)
+        if le is not None and val > le:
+            raise self.error(f"{key}={val} must be <= {le}")
         return val
 
     def numbers(self, key, *, ge=None):
         """A non-empty list of finite floats."""
         val = self.raw(key, _REQUIRED)
         if not isinstance(val, list) or not val:
-            raise self.error(f"{key}={val!r} must be a non-empty list of numbers")
+            raise self.error(f"{key}={_fmt(val)} must be a non-empty list of numbers")
         out = np.array([self.as_number(key, v, f"{key}[{i}]") for i, v in enumerate(val)])
         for i, v in enumerate(out):
             self.check_bounds(key, v, ge=ge, label=f"{key}[{i}]")
@@ -165,9 +177,9 @@ class _Table:
         if key not in self.data:
             return val
         if not isinstance(val, str) or not val.strip():
-            raise self.error(f"{key}={val!r} must be a non-empty string")
+            raise self.error(f"{key}={_fmt(val)} must be a non-empty string")
         if choices is not None and val not in choices:
-            raise self.error(f"{key}={val!r} must be one of {', '.join(map(repr, choices))}")
+            raise self.error(f"{key}={_fmt(val)} must be one of {', '.join(map(repr, choices))}")
         return val
 
     def exclusive(self, *groups) -> int:
@@ -189,19 +201,6 @@ class _Table:
 # --------------------------------------------------------------------------- reading
 
 
-def _read_toml(path: Path) -> dict:
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError as err:
-        raise MachineFileError(f"machine file {path} does not exist") from err
-    except (OSError, UnicodeDecodeError) as err:
-        raise MachineFileError(f"cannot read machine file {path}: {err}") from err
-    try:
-        return tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
-        raise MachineFileError(f"{path}: not valid TOML: {err}") from err
-
-
 def _entries(data: dict, key: str, file: str, head_word: str) -> list[_Table]:
     """The ``[[key]]`` array of tables as _Table objects (``[]`` when absent)."""
     val = data.get(key, [])
@@ -213,7 +212,7 @@ def _entries(data: dict, key: str, file: str, head_word: str) -> list[_Table]:
     out = []
     for i, tab in enumerate(val, start=1):
         name = tab.get("name")
-        head = f"{head_word} {name!r}" if isinstance(name, str) else f"{head_word} #{i}"
+        head = f"{head_word} {_fmt(name)}" if isinstance(name, str) else f"{head_word} #{i}"
         out.append(_Table(tab, head, f"{file}, [[{key}]] #{i}"))
     return out
 
@@ -335,7 +334,7 @@ def _shaft_sections(data: dict, file: str, materials: dict, h_default: float) ->
                     f"inner diameter {_fmt(di)} m must be < outer diameter {_fmt(do)} m at the {side} end"
                 )
         mat = _lookup_material(t, materials)
-        n_el = t.integer("elements", None, ge=1)
+        n_el = t.integer("elements", None, ge=1, le=MAX_NODES)
         h = length / n_el if n_el is not None else h_default
         tag = t.string("name", f"shaft{i + 1}")
         sections.append(_Section(z, z + length, (_Layer(idl, odl, idr, odr, mat, tag=tag),), h))
@@ -354,7 +353,7 @@ def _ross_sections(rotor: Rotor) -> list[_Section]:
     return [_Section(zn[n], zn[n + 1], tuple(layers), math.inf) for n, layers in sorted(by_n.items())]
 
 
-def _mesh(sections: list[_Section], points) -> tuple[np.ndarray, tuple]:
+def _mesh(sections: list[_Section], points, file: str) -> tuple[np.ndarray, tuple]:
     """Nodes and shaft elements: a node at every section end and point, elements <= h.
 
     Points closer than MERGE_TOL to a node already placed join it (section ends first).
@@ -364,16 +363,24 @@ def _mesh(sections: list[_Section], points) -> tuple[np.ndarray, tuple]:
         i = bisect.bisect_left(forced, p)
         if all(abs(p - forced[j]) > MERGE_TOL for j in (i - 1, i) if 0 <= j < len(forced)):
             forced.insert(i, p)
-    nodes = [sections[0].za]
-    segments = []
+    pieces = []
     for s in sections:
         cuts = [s.za] + [p for p in forced if s.za + MERGE_TOL < p < s.zb - MERGE_TOL] + [s.zb]
         for a, b in zip(cuts[:-1], cuts[1:]):
-            n_el = 1 if math.isinf(s.h) else max(1, math.ceil((b - a) / s.h - 1e-9))
-            for k in range(1, n_el + 1):
-                z_left, z_right = nodes[-1], (b if k == n_el else a + (b - a) * k / n_el)
-                segments += _elements(s, len(nodes) - 1, z_left, z_right)
-                nodes.append(z_right)
+            pieces.append((s, a, b, 1 if math.isinf(s.h) else max(1, math.ceil((b - a) / s.h - 1e-9))))
+    count = 1 + sum(p[3] for p in pieces)
+    if count > MAX_NODES:
+        raise MachineFileError(
+            f"the mesh would have {count} nodes, more than the {MAX_NODES} allowed: make "
+            f"[mesh] max_element_length or a section's elements coarser ({file})"
+        )
+    nodes = [sections[0].za]
+    segments = []
+    for s, a, b, n_el in pieces:
+        for k in range(1, n_el + 1):
+            z_left, z_right = nodes[-1], (b if k == n_el else a + (b - a) * k / n_el)
+            segments += _elements(s, len(nodes) - 1, z_left, z_right)
+            nodes.append(z_right)
     return np.array(nodes), tuple(segments)
 
 
@@ -706,7 +713,7 @@ def load_machine_file(path) -> Rotor:
     """
     path = Path(path)
     file = str(path)
-    data = _read_toml(path)
+    data = read_toml(path, "machine file")
     top = _Table(data, "machine file", file)
     top.check_keys(TOP_KEYS)
     machine = _machine(data, file)
@@ -730,7 +737,7 @@ def load_machine_file(path) -> Rotor:
     points = [z for s in seats for z in (s.z0, 0.5 * (s.z0 + s.z1), s.z1)]
     if ross is None:
         points += [m.z for m in masses] + [s.z for s in supports] + [p.z for p in probes]
-    nodes, segments = _mesh(sections, points)
+    nodes, segments = _mesh(sections, points, file)
     seats = [replace(s, node=_node_index(nodes, 0.5 * (s.z0 + s.z1))) for s in seats]
     disks = tuple(Disk(_node_index(nodes, m.z), m.m, m.Id, m.Ip, m.name) for m in masses)
     bearings = tuple(

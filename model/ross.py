@@ -10,26 +10,60 @@ Node positions follow ROSS: node n+1 sits one element length after node n.
 
 from __future__ import annotations
 
-import tomllib
+import reprlib
 from pathlib import Path
 
 import numpy as np
 
 from .errors import MachineFileError
+from .tomlio import read_toml
 from .rotor import COEFFS, MASS_COEFFS, Bearing, Disk, Material, Rotor, ShaftSegment
+from .system import MAX_LENGTH, MAX_NODES
 
 
-def _num(table, key, where, path, default=None):
+def _short(val) -> str:
+    """``val`` for a message: floats in short form, long values cut."""
+    return f"{val:.6g}" if isinstance(val, float) else reprlib.repr(val)
+
+
+def _num(table, key, where, path, default=None, *, gt=None, ge=None, lt=None, le=None, unit=""):
+    """``table[key]`` as a finite float within the bounds given (``default`` when absent)."""
     if key not in table:
         if default is not None:
             return default
         raise MachineFileError(f"{where}: missing key {key!r} ({path})")
     val = table[key]
     if isinstance(val, bool) or not isinstance(val, (int, float)):
-        raise MachineFileError(f"{where}: {key}={val!r} must be a number ({path})")
+        raise MachineFileError(f"{where}: {key}={_short(val)} must be a number ({path})")
     if not np.isfinite(val):
-        raise MachineFileError(f"{where}: {key}={val!r} must be finite ({path})")
+        raise MachineFileError(f"{where}: {key}={_short(val)} must be finite ({path})")
+    for bound, ok, word in ((gt, lambda b: val > b, ">"), (ge, lambda b: val >= b, ">="),
+                            (lt, lambda b: val < b, "<"), (le, lambda b: val <= b, "<=")):
+        if bound is not None and not ok(bound):
+            raise MachineFileError(f"{where}: {key}={val:.6g}{unit} must be {word} {bound:g} ({path})")
     return float(val)
+
+
+def _node(table, where, path) -> int:
+    """The element's node number ``n``: a whole number in 0 .. MAX_NODES."""
+    n = _num(table, "n", where, path)
+    if n != int(n) or not 0 <= n <= MAX_NODES:
+        raise MachineFileError(f"{where}: n={_short(table['n'])} must be a whole number in 0..{MAX_NODES} ({path})")
+    return int(n)
+
+
+def _series(tab, key, where, path, default):
+    """A coefficient or ``frequency``: a number or a non-empty flat list of finite numbers."""
+    val = tab.get(key, default)
+    vals = val if isinstance(val, list) else [val]
+    if not vals or len(vals) > 10_000 or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in vals):
+        raise MachineFileError(
+            f"{where}: {key}={_short(val)} must be a number or a non-empty list of up to 10000 numbers ({path})"
+        )
+    arr = np.array(vals, float)
+    if not np.all(np.isfinite(arr)):
+        raise MachineFileError(f"{where}: {key} has non-finite values ({path})")
+    return arr
 
 
 def read_ross(path, *, name: str | None = None, hotspots=(), probes=(), rated_speed=None) -> Rotor:
@@ -50,12 +84,7 @@ def read_ross(path, *, name: str | None = None, hotspots=(), probes=(), rated_sp
         a bearing on a node that does not exist.
     """
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except (OSError, UnicodeDecodeError) as err:
-        raise MachineFileError(f"cannot read ROSS rotor file {path}: {err}") from err
-    except tomllib.TOMLDecodeError as err:
-        raise MachineFileError(f"{path}: not valid TOML: {err}") from err
+    data = read_toml(path, "ROSS rotor file")
     shaft, disks, bearings = [], [], []
     for key, tab in data.items():
         if not isinstance(tab, dict) or key == "parameters":
@@ -66,20 +95,19 @@ def read_ross(path, *, name: str | None = None, hotspots=(), probes=(), rated_sp
             mat = tab.get("material")
             if not isinstance(mat, dict):
                 raise MachineFileError(f"{where}: missing material table ({path})")
-            E = _num(mat, "E", where + ".material", path)
+            E = _num(mat, "E", where + ".material", path, gt=0)
             if "G_s" in mat:
-                G_s = _num(mat, "G_s", where + ".material", path)
+                G_s = _num(mat, "G_s", where + ".material", path, gt=0)
             else:
-                nu = _num(mat, "Poisson", where + ".material", path)
+                nu = _num(mat, "Poisson", where + ".material", path, gt=-1, lt=0.5)
                 G_s = E / (2 * (1 + nu))
             material = Material(
-                str(mat.get("name", "material")), E, G_s, _num(mat, "rho", where + ".material", path)
+                str(mat.get("name", "material")), E, G_s, _num(mat, "rho", where + ".material", path, gt=0)
             )
-            vals = {k: _num(tab, k, where, path) for k in ("L", "idl", "odl")}
-            vals["idr"] = _num(tab, "idr", where, path, vals["idl"])
-            vals["odr"] = _num(tab, "odr", where, path, vals["odl"])
-            if vals["L"] <= 0:
-                raise MachineFileError(f"{where}: L={vals['L']} m must be > 0 ({path})")
+            vals = {k: _num(tab, k, where, path, gt=0 if k == "L" else None, le=MAX_LENGTH, unit=" m")
+                    for k in ("L", "idl", "odl")}
+            vals["idr"] = _num(tab, "idr", where, path, vals["idl"], le=MAX_LENGTH, unit=" m")
+            vals["odr"] = _num(tab, "odr", where, path, vals["odl"], le=MAX_LENGTH, unit=" m")
             for side in ("l", "r"):
                 if not 0 <= vals["id" + side] < vals["od" + side]:
                     raise MachineFileError(
@@ -90,7 +118,7 @@ def read_ross(path, *, name: str | None = None, hotspots=(), probes=(), rated_sp
                 raise MachineFileError(f"{where}: axial_force and torque are not supported ({path})")
             shaft.append(
                 ShaftSegment(
-                    n=int(_num(tab, "n", where, path)),
+                    n=_node(tab, where, path),
                     material=material,
                     shear=bool(tab.get("shear_effects", True)),
                     rotary_inertia=bool(tab.get("rotary_inertia", True)),
@@ -102,41 +130,40 @@ def read_ross(path, *, name: str | None = None, hotspots=(), probes=(), rated_sp
             method = tab.get("shear_method_calc", "cowper")
             if method != "cowper":
                 raise MachineFileError(
-                    f"{where}: shear_method_calc={method!r}; only 'cowper' is supported ({path})"
+                    f"{where}: shear_method_calc={_short(method)}; only 'cowper' is supported ({path})"
                 )
         elif kind == "DiskElement":
             disks.append(
                 Disk(
-                    int(_num(tab, "n", where, path)),
-                    _num(tab, "m", where, path),
-                    _num(tab, "Id", where, path),
-                    _num(tab, "Ip", where, path),
+                    _node(tab, where, path),
+                    _num(tab, "m", where, path, ge=0),
+                    _num(tab, "Id", where, path, ge=0),
+                    _num(tab, "Ip", where, path, ge=0),
                     str(tab.get("tag", tag)),
                 )
             )
         elif kind == "PointMass":
-            mx = _num(tab, "mx", where, path, 0.0)
-            my = _num(tab, "my", where, path, mx)
+            mx = _num(tab, "mx", where, path, 0.0, ge=0)
+            my = _num(tab, "my", where, path, mx, ge=0)
             if mx != my:
                 raise MachineFileError(f"{where}: anisotropic point mass mx != my is not supported ({path})")
-            disks.append(Disk(int(_num(tab, "n", where, path)), mx, 0.0, 0.0, str(tab.get("tag", tag))))
+            disks.append(Disk(_node(tab, where, path), mx, 0.0, 0.0, str(tab.get("tag", tag))))
         elif kind in ("BearingElement", "SealElement"):
-            n = int(_num(tab, "n", where, path))
+            n = _node(tab, where, path)
             if tab.get("n_link") not in (None, "None"):
                 raise MachineFileError(f"{where}: n_link (support elements) is not supported ({path})")
             coeffs = {}
             length = None
             for c in COEFFS + MASS_COEFFS:
-                v = tab.get(c, [0.0])
-                arr = np.atleast_1d(np.asarray(v, float))
-                if not np.all(np.isfinite(arr)):
-                    raise MachineFileError(f"{where}: {c} has non-finite values ({path})")
+                arr = _series(tab, c, where, path, [0.0])
                 coeffs[c] = arr
                 if len(arr) > 1:
                     length = len(arr) if length is None else length
                     if len(arr) != length:
                         raise MachineFileError(f"{where}: {c} has {len(arr)} values, expected {length} ({path})")
-            freq = np.atleast_1d(np.asarray(tab.get("frequency", [0.0]), float))
+            freq = _series(tab, "frequency", where, path, [0.0])
+            if np.any(np.diff(freq) <= 0):
+                raise MachineFileError(f"{where}: frequency must strictly increase ({path})")
             nfreq = len(freq) if "frequency" in tab else (length or 1)
             if length is not None and len(freq) != length:
                 raise MachineFileError(

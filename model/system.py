@@ -23,6 +23,16 @@ from scipy.sparse.csgraph import reverse_cuthill_mckee
 
 from .errors import ModelError, SolverError
 
+MAX_NODES = 5000
+"""Most shaft nodes a machine may have (4 DOFs each: 20,000 shaft DOFs, plus 2 per pedestal).
+
+Machine files, ROSS files and matrix files beyond it are refused before anything is
+allocated; the banded solvers would cope, but no lateral rotor model needs that many.
+"""
+
+MAX_LENGTH = 1000.0
+"""Largest magnitude of a length, axial position or diameter in a machine or ROSS file (m)."""
+
 
 def _readonly(a):
     a = np.array(a, copy=True)
@@ -183,6 +193,15 @@ class RotorSystem:
     rated_speed: float | None = None
     source: str = ""
     _banded: dict = field(default_factory=dict, repr=False, compare=False)
+
+    def __post_init__(self):
+        bad = [nm for nm in ("M", "G", "K_R", "K0", "C0") if not np.all(np.isfinite(getattr(self, nm).data))]
+        bad += [f"table {t.name!r}" for t in self.tables if not np.all(np.isfinite(t._stack))]
+        if bad:
+            raise ModelError(
+                f"machine {self.name!r}: {', '.join(bad)} overflowed to non-finite values; are the "
+                f"material constants, dimensions and coefficients in SI units? ({self.source or self.name})"
+            )
 
     @property
     def n(self) -> int:

@@ -340,7 +340,7 @@ def test_ross_and_shaft_both(tmp_path):
 
 def test_ross_file_missing(tmp_path):
     path = write(tmp_path, '[machine]\nname = "x"\nross = "missing.ross.toml"\n')
-    with pytest.raises(MachineFileError, match=r"ross='missing.ross.toml': cannot read ROSS rotor file") as info:
+    with pytest.raises(MachineFileError, match=r"ross='missing.ross.toml': ROSS rotor file .*missing.ross.toml does not exist") as info:
         load_machine_file(path)
     assert str(path) in str(info.value)
 
