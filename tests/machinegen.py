@@ -1,9 +1,9 @@
 """Random *valid* machine files for the band-layout and property tests, and the fuzzer.
 
 :func:`machine_toml` turns a plain parameter dict into machine-file text
-(docs/machine-file.md); :func:`random_params` draws such a dict from a
-``numpy.random.Generator``; ``tests/test_properties.py`` draws it with hypothesis
-instead. Every machine drawn is physically valid: positive masses and direct
+(docs/machine-file.md); :func:`draw_params` draws such a dict from a :class:`Picker`,
+fed by a ``numpy.random.Generator`` (:func:`random_params`) or by hypothesis
+(``tests/test_properties.py``). Every machine drawn is physically valid: positive masses and direct
 coefficients, strictly increasing speed tables, hot-spot seats on the shaft with a
 reference the file format accepts.
 """
@@ -71,84 +71,110 @@ def shaft_length(p: dict) -> float:
     return sum(s[0] for s in p["sections"])
 
 
-def finish(p: dict, pick) -> dict:
-    """Add hot spots (``pick(kind, *args)`` draws a number) valid for the bearings of ``p``.
+class Picker:
+    """Numbers for :func:`draw_params`: ``u(lo, hi)`` uniform, ``i(lo, hi)`` integer in
+    [lo, hi], ``b(prob)`` a coin. From a numpy Generator, or from hypothesis's ``draw``."""
 
-    ``pick("u")`` is uniform in [0, 1), ``pick("i", n)`` an integer in [0, n).
-    A seat lies anywhere on the shaft; it uses reference = "bearings" when at least two
-    bearings lie outside it, else "seat"; relative motion only where a pedestal exists.
-    """
+    def __init__(self, rng=None, draw=None):
+        self.rng, self.draw = rng, draw
+
+    def mm(self, lo, hi) -> float:
+        """A length or position in [lo, hi] m, rounded to the millimetre as on a drawing
+        (hypothesis would otherwise place a bearing 1e-7 m from a section end, and an
+        element that short makes every eigenvalue ill-conditioned: kappa ~ 1e12)."""
+        return min(max(round(self.u(lo, hi), 3), lo), hi)
+
+    def u(self, lo=0.0, hi=1.0) -> float:
+        if self.draw is not None:
+            from hypothesis import strategies as st
+
+            return self.draw(st.floats(lo, hi))
+        return float(self.rng.uniform(lo, hi))
+
+    def i(self, lo, hi) -> int:
+        if self.draw is not None:
+            from hypothesis import strategies as st
+
+            return self.draw(st.integers(lo, hi))
+        return int(self.rng.integers(lo, hi + 1))
+
+    def b(self, prob=0.5) -> bool:
+        return self.u() < prob
+
+
+def draw_params(pk: Picker, *, n_bearings=None, pedestals=None, max_elements=40) -> dict:
+    """A random valid machine: 1-5 sections (bores, fixed element counts), 2-4 bearings
+    anywhere (overhangs), cross-coupled and tabulated over speed or constant, in pedestals
+    or grounded, 0-2 seals (negative direct stiffness allowed), 0-3 disks, 1-3 hot spots
+    anywhere on the shaft, meshes of 2 to ``max_elements`` elements over the length."""
+    sections = []
+    for _ in range(pk.i(1, 5)):
+        od = pk.mm(0.08, 0.9)
+        bore = pk.mm(0.01, 0.6 * od) if pk.b(0.3) else 0.0
+        n_el = pk.i(1, 5) if pk.b(0.3) else 0
+        sections.append((pk.mm(0.2, 3.0), od, bore, n_el))
+    p = {"sections": sections}
+    L = shaft_length(p)
+    p["max_element_length"] = L / pk.i(2, max_elements)
+    nb = n_bearings or pk.i(2, 4)
+    gap = 0.02 * L  # bearings anywhere on the shaft, at least 2 % of its length apart
+    zs = [round(z + i * gap, 3) for i, z in enumerate(sorted(pk.mm(0.0, L - (nb - 1) * gap) for _ in range(nb)))]
+    p["bearings"] = [_support(pk, f"B{i}", z, "bearing", pedestals) for i, z in enumerate(zs)]
+    p["seals"] = [_support(pk, f"S{i}", pk.mm(0.0, L), "seal", False) for i in range(pk.i(0, 2))]
+    p["disks"] = [(pk.mm(0.0, L), pk.u(10, 2000), pk.u(0, 50), pk.u(0, 100)) for _ in range(pk.i(0, 3))]
+    p["hotspots"] = _hotspots(pk, p, pk.i(1, 3))
+    return p
+
+
+def random_params(rng, **kw) -> dict:
+    """:func:`draw_params` from a numpy Generator."""
+    return draw_params(Picker(rng=rng), **kw)
+
+
+def _hotspots(pk, p, count):
+    """Seats anywhere on the shaft; reference = "bearings" when at least two bearings lie
+    outside the seat, else "seat"; relative motion only where a pedestal exists."""
     L = shaft_length(p)
     bz = [b["z"] for b in p["bearings"]]
     peds = [b["name"] for b in p["bearings"] if b.get("pedestal")]
     hot = []
-    for _ in range(p.pop("n_hotspots")):
-        w = 0.02 + 0.2 * pick("u") * L
-        w = min(w, 0.5 * L)
-        z0 = pick("u") * (L - w)
-        z1 = z0 + w
+    for _ in range(count):
+        w = round(min(0.02 + 0.2 * pk.u() * L, 0.5 * L), 3)
+        z0 = pk.mm(0.0, L - w)
+        z1 = round(z0 + w, 3)
         outside = [z for z in bz if z < z0 - 1e-6 or z > z1 + 1e-6]
-        ref = "bearings" if len(outside) >= 2 and pick("u") < 0.8 else "seat"
-        h = {"z0": z0, "z1": z1, "diameter": 0.05 + 0.5 * pick("u"), "reference": ref}
-        if peds and pick("u") < 0.3:
-            h["housing"] = peds[pick("i", len(peds))]
+        ref = "bearings" if len(outside) >= 2 and pk.b(0.8) else "seat"
+        h = {"z0": z0, "z1": z1, "diameter": pk.u(0.05, 0.55), "reference": ref}
+        if peds and pk.b(0.3):
+            h["housing"] = peds[pk.i(0, len(peds) - 1)]
         hot.append(h)
-    p["hotspots"] = hot
-    return p
+    return hot
 
 
-def random_params(rng, *, n_bearings=None, pedestals=None) -> dict:
-    """A random valid machine (2-4 bearings, cross-coupling, speed tables, pedestals,
-    overhangs, seals, disks, hot spots anywhere, coarse to fine meshes)."""
-
-    def pick(kind, n=None):
-        return float(rng.random()) if kind == "u" else int(rng.integers(n))
-
-    n_sec = int(rng.integers(1, 6))
-    sections = []
-    for _ in range(n_sec):
-        od = float(rng.uniform(0.08, 0.9))
-        bore = float(rng.uniform(0, 0.6) * od) if rng.random() < 0.3 else 0.0
-        n_el = int(rng.integers(1, 6)) if rng.random() < 0.3 else 0
-        sections.append((float(rng.uniform(0.2, 3.0)), od, bore, n_el))
-    p = {"sections": sections, "max_element_length": float(rng.choice([0.05, 0.1, 0.2, 0.37, 0.6, 1.5]))}
-    L = shaft_length(p)
-    nb = n_bearings or int(rng.integers(2, 5))
-    # bearings anywhere, overhangs allowed; at least 2 % of the length apart
-    zs = sorted(rng.uniform(0, L, nb))
-    for i in range(1, nb):
-        zs[i] = min(max(zs[i], zs[i - 1] + 0.02 * L), L)
-    p["bearings"] = [_support(rng, f"B{i}", z, "bearing", pedestals) for i, z in enumerate(zs)]
-    p["seals"] = [_support(rng, f"S{i}", float(rng.uniform(0, L)), "seal", False)
-                  for i in range(int(rng.integers(0, 3)))]
-    p["disks"] = [(float(rng.uniform(0, L)), float(rng.uniform(10, 2000)), float(rng.uniform(0, 50)),
-                   float(rng.uniform(0, 100))) for _ in range(int(rng.integers(0, 4)))]
-    p["n_hotspots"] = int(rng.integers(1, 4))
-    return finish(p, pick)
-
-
-def _support(rng, name, z, kind, pedestal):
-    k = 10 ** rng.uniform(7, 9.5)
-    c = k * 10 ** rng.uniform(-5, -3)
-    zero = rng.random() < 0.3  # exactly zero cross-coupling (explicit zeros in the blocks)
+def _support(pk, name, z, kind, pedestal):
+    k = 10 ** pk.u(7, 9.5)
+    c = k * 10 ** pk.u(-5, -3)
+    zero = pk.b(0.3)  # exactly zero cross-coupling (stored zeros in the blocks)
     coeffs = {
-        "kxx": k * (-0.5 if kind == "seal" and rng.random() < 0.3 else 1.0),
-        "kyy": k * rng.uniform(0.5, 3),
-        "kxy": 0.0 if zero else k * rng.uniform(-0.3, 0.3),
-        "kyx": 0.0 if zero else k * rng.uniform(-0.3, 0.3),
-        "cxx": c, "cyy": c * rng.uniform(0.5, 3),
-        "cxy": 0.0 if zero else c * rng.uniform(-0.1, 0.1),
+        "kxx": k * (-0.5 if kind == "seal" and pk.b(0.3) else 1.0),
+        "kyy": k * pk.u(0.5, 3),
+        "kxy": 0.0 if zero else k * pk.u(-0.3, 0.3),
+        "kyx": 0.0 if zero else k * pk.u(-0.3, 0.3),
+        "cxx": c, "cyy": c * pk.u(0.5, 3),
+        "cxy": 0.0 if zero else c * pk.u(-0.1, 0.1),
         "cyx": 0.0,
     }
     b = {"name": name, "z": float(z), "coeffs": coeffs}
-    if rng.random() < 0.6:
-        ns = int(rng.integers(2, 7))
-        b["speeds_rpm"] = [float(x) for x in sorted(rng.choice(range(100, 9000, 100), ns, replace=False))]
-        b["factors"] = {key: [float(f) for f in rng.uniform(0.6, 1.4, ns)] for key in coeffs
-                        if rng.random() < 0.6}
-    want_ped = (rng.random() < 0.6) if pedestal is None else pedestal
+    if pk.b(0.6):
+        ns = pk.i(2, 6)
+        speeds = [round(pk.u(0, 3000), 1)]
+        for _ in range(ns - 1):
+            speeds.append(round(speeds[-1] + pk.u(100, 1500), 1))
+        b["speeds_rpm"] = speeds
+        b["factors"] = {key: [pk.u(0.6, 1.4) for _ in range(ns)] for key in coeffs if pk.b(0.6)}
+    want_ped = pk.b(0.6) if pedestal is None else pedestal
     if kind == "bearing" and want_ped:
-        m = 10 ** rng.uniform(2, 4)
-        kp = k * 10 ** rng.uniform(-0.5, 0.5)
-        b["pedestal"] = (m, kp, kp * rng.uniform(0.5, 2), 0.03 * 2 * math.sqrt(kp * m), 0.0)
+        m = 10 ** pk.u(2, 4)
+        kp = k * 10 ** pk.u(-0.5, 0.5)
+        b["pedestal"] = (m, kp, kp * pk.u(0.5, 2), 0.03 * 2 * math.sqrt(kp * m), 0.0)
     return b
