@@ -92,8 +92,8 @@ def test_the_machine_that_crashed_runs_every_analysis(tmp_path):
 
 
 @pytest.mark.parametrize("argv", [["model", "eig", "--method", "dense"], ["model", "eig"],
-                                  ["model", "chart", "--speeds", "1000:3000:1000"],
-                                  ["model", "campbell", "--speeds", "0:3000:1500"]])
+                                  ["model", "chart", "--speeds", "1000:3000:3"],
+                                  ["model", "campbell", "--speeds", "0:3000:3"]])
 def test_cli_on_the_machine_that_crashed(tmp_path, argv, capsys):
     from monitor.cli import main
 
