@@ -247,10 +247,37 @@ def _open_text(path):
         return raw.decode("cp1252", errors="replace")
 
 
+def _split_lines(lines, delim, first):
+    """(line number, cells) of each line, or (line number, None, reason) when the CSV
+    module cannot split it. One physical line is one row: a quote left open (or a field
+    over ``csv.field_size_limit()``, 128 KiB) spoils that row only, not the rest of the file."""
+    out = []
+    reader = csv.reader(lines, delimiter=delim)
+    try:
+        rows = list(reader)
+    except csv.Error:
+        rows = None
+    fast = rows is not None and len(rows) == len(lines) and not lines[-1].count('"') % 2
+    if fast and not any("\n" in c or "\r" in c for r in rows for c in r):
+        return [(first + i, cells, None) for i, cells in enumerate(rows)]
+    for i, line in enumerate(lines):  # slow path: something spans lines or breaks the reader
+        try:
+            cells = next(csv.reader((line.rstrip("\r\n"),), delimiter=delim), [])
+        except csv.Error as err:
+            out.append((first + i, None, f"cannot split the row: {err}"))
+            continue
+        if line.count('"') % 2:
+            out.append((first + i, None, "a quoted field is not closed on its line"))
+            continue
+        out.append((first + i, cells, None))
+    return out
+
+
 def _rows(path):
-    """(line number, list of cells) of the data lines, the header, the delimiter."""
+    """(header, [(line number, cells)], delimiter, header line, [(line number, reason)])
+    of the data lines; rows the CSV module cannot split are returned as rejects."""
     text = _open_text(path)
-    lines = text.splitlines(keepends=True)
+    lines = text.splitlines()
     hi = 0
     while hi < len(lines) and (not lines[hi].strip() or lines[hi].lstrip().startswith("#")):
         hi += 1
@@ -261,18 +288,21 @@ def _rows(path):
     delim = max(counts, key=counts.get)
     if counts[delim] == 0:
         delim = ","
-    reader = csv.reader(lines[hi:], delimiter=delim)
-    header = [h.strip() for h in next(reader)]
-    base = hi  # reader.line_num counts from the header
-    out = []
-    for cells in reader:
-        line = base + reader.line_num
+    split = _split_lines(lines[hi:], delim, hi + 1)
+    if split[0][1] is None:
+        raise DataError(f"{path}: cannot read the header line {hi + 1}: {split[0][2]}")
+    header = [h.strip() for h in split[0][1]]
+    out, bad = [], []
+    for line, cells, why in split[1:]:
+        if cells is None:
+            bad.append((line, why))
+            continue
         if not cells or all(not c.strip() for c in cells):
             continue
         if cells[0].lstrip().startswith("#"):
             continue
         out.append((line, cells))
-    return header, out, delim, base + 1
+    return header, out, delim, hi + 1, bad
 
 
 def _detect(header, layout):
@@ -353,10 +383,12 @@ def read_csv(path, *, layout: str = "auto", probes=None, speed_rpm: float | None
     rejected row or sample with its row number.
     """
     path = Path(path)
-    header, rows, delim, header_line = _rows(path)
+    header, rows, delim, header_line, unsplit = _rows(path)
     layout, roles, wide_cols = _detect(header, layout)
     num = _Num(decimal_comma=(delim != ","))
     counter = ReadCounter(str(path))
+    for line, why in unsplit:
+        counter.reject("malformed row", f"row {line} ({why})")
     tcols = _time_cols(roles, header, path)
     speed_col = _one(roles, "speed", path, required=False)
     if speed_col is None and speed_rpm is None:
@@ -507,7 +539,12 @@ def _maybe_reverse(cand):
 
 
 def _iso_ms(t: float) -> str:
-    dt = datetime.fromtimestamp(round(t * 1000.0) / 1000.0, timezone.utc)
+    """ISO 8601 UTC to the millisecond; "" where datetime cannot hold ``t`` (the t_s
+    column still holds the exact seconds)."""
+    try:
+        dt = datetime.fromtimestamp(round(t * 1000.0) / 1000.0, timezone.utc)
+    except (OverflowError, ValueError, OSError):
+        return ""
     return dt.strftime("%Y-%m-%dT%H:%M:%S.") + f"{dt.microsecond // 1000:03d}Z"
 
 

@@ -74,10 +74,9 @@ def _ns(t) -> int:
     t = float(t)
     if not math.isfinite(t):
         raise DataError(f"message time {t!r} is not finite; MCAP log times are ns since the epoch")
-    ns = int(t * 1e9)
-    if ns < 0 or ns >= 1 << 64:
+    if not 0.0 <= t < 1.8e10:  # before int(): t * 1e9 overflows to inf for huge t
         raise DataError(f"message time {t!r} s is outside the MCAP range (0 .. 1.8e10 s since 1970)")
-    return ns
+    return min(int(t * 1e9), (1 << 64) - 1)
 
 
 def _clean(obj, where="message"):
@@ -419,7 +418,10 @@ def _num(d, key):
         return math.nan
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         raise TypeError(f"{key} is {type(v).__name__}, not a number")
-    return float(v)
+    try:
+        return float(v)
+    except OverflowError:  # a JSON integer beyond the float range
+        raise ValueError(f"{key} = {str(v)[:20]}... is beyond the float range") from None
 
 
 def _str(d, key):
@@ -483,9 +485,10 @@ def _iter_raw(path, counter: ReadCounter, probes=None):
             builtin = topic in BUILTIN_SCHEMAS
             try:
                 d = json.loads(rec.data)
-            except (ValueError, UnicodeDecodeError):
+            except (ValueError, UnicodeDecodeError, RecursionError) as err:
                 if builtin:
-                    counter.reject("malformed message", f"{where} ({topic}: not JSON)")
+                    why = "JSON nested too deeply" if isinstance(err, RecursionError) else "not JSON"
+                    counter.reject("malformed message", f"{where} ({topic}: {why})")
                 else:
                     yield topic, rec.log_time / 1e9, "other", rec.data
                 continue
@@ -532,8 +535,8 @@ def _iter_raw(path, counter: ReadCounter, probes=None):
                     yield topic, t, "truth", row
                 else:  # TOPIC_STATE: informational
                     yield topic, t, "state", d
-            except (KeyError, TypeError, ValueError) as err:
-                what = f"missing field {err}" if isinstance(err, KeyError) else str(err)
+            except (KeyError, TypeError, ValueError, AttributeError, OverflowError, RecursionError) as err:
+                what = f"missing field {err}" if isinstance(err, KeyError) else str(err)[:200]
                 counter.reject("malformed message", f"{where} ({topic}: {what})")
     finally:
         counter.truncated = scan.truncated

@@ -7,6 +7,16 @@ from collections import deque
 
 from monitor.io.records import QUALITY, ReadReport
 
+MAX_AMPLITUDE_UM_PP = 10000.0
+"""Largest 1x amplitude accepted (um pp): 10 mm, beyond any bearing clearance."""
+
+MAX_SPEED_RPM = 100000.0
+"""Largest speed accepted (rpm)."""
+
+MAX_ABS_TIME_S = 1e11
+"""Largest |time| accepted (s since the epoch, or since the start of a relative
+recording): about year 5100, well inside what datetime and MCAP's ns can hold."""
+
 
 class ReadCounter:
     """Mutable tally of a read: accepted samples, rejects by reason with examples,
@@ -46,8 +56,10 @@ class ReadCounter:
 class SampleValidator:
     """The validation rules of docs/data-contract.md, applied in file order.
 
-    Reasons: "nan" (a non-finite time, amplitude, phase or speed), "negative amplitude",
-    "phase out of range" (outside [0, 360)), "negative speed", "unknown quality",
+    Reasons: "nan" (a non-finite time, amplitude, phase or speed), "time out of range"
+    (|t| > MAX_ABS_TIME_S), "negative amplitude", "amplitude too large"
+    (> ``max_amplitude_um_pp``), "phase out of range" (outside [0, 360)), "negative
+    speed", "speed too large" (> ``max_speed_rpm``), "unknown quality",
     "unknown probe" (only when a probe list is known), "duplicate" (the same sample
     again), "time backwards" (earlier than the last accepted sample of that probe),
     "duplicate time" (same time as the last accepted sample of that probe, other values).
@@ -55,8 +67,11 @@ class SampleValidator:
 
     WINDOW = 64  # per probe: recent samples remembered to tell duplicates from backward steps
 
-    def __init__(self, counter: ReadCounter, probes=None):
+    def __init__(self, counter: ReadCounter, probes=None, *, max_amplitude_um_pp: float = MAX_AMPLITUDE_UM_PP,
+                 max_speed_rpm: float = MAX_SPEED_RPM):
         self.counter = counter
+        self.max_amplitude_um_pp = float(max_amplitude_um_pp)
+        self.max_speed_rpm = float(max_speed_rpm)
         self.probes = None if probes is None else frozenset(probes)
         self._last: dict[str, float] = {}
         self._recent: dict[str, tuple[deque, set]] = {}
@@ -68,12 +83,18 @@ class SampleValidator:
     def reason(self, t, probe, a, phi, speed, quality):
         if not (math.isfinite(t) and math.isfinite(a) and math.isfinite(phi) and math.isfinite(speed)):
             return "nan"
+        if abs(t) > MAX_ABS_TIME_S:
+            return "time out of range"
         if a < 0:
             return "negative amplitude"
+        if a > self.max_amplitude_um_pp:
+            return "amplitude too large"
         if not 0.0 <= phi < 360.0:
             return "phase out of range"
         if speed < 0:
             return "negative speed"
+        if speed > self.max_speed_rpm:
+            return "speed too large"
         if quality not in QUALITY:
             return "unknown quality"
         if self.probes is not None and probe not in self.probes:
