@@ -165,14 +165,16 @@ def _float_type(what: str, *, gt: float | None = None, ge: float | None = None):
     return conv
 
 
-def _int_type(what: str, lo: int):
+def _int_type(what: str, lo: int, hi: int | None = None):
     def conv(text: str) -> int:
         try:
             v = int(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{what} {text!r} is not a whole number") from None
+            raise argparse.ArgumentTypeError(f"{what} {text[:40]!r} is not a whole number") from None
         if v < lo:
             raise argparse.ArgumentTypeError(f"{what} {v} must be >= {lo}")
+        if hi is not None and v > hi:
+            raise argparse.ArgumentTypeError(f"{what} {v} must be <= {hi}")
         return v
 
     return conv

@@ -279,7 +279,7 @@ def cmd_model_info(args) -> int:
 def _campbell_args(p):
     add_machine_argument(p)
     add_speeds_option(p, "0 to 1.3 x rated speed, 41 speeds; 0-5000 rpm without a rated speed")
-    p.add_argument("--modes", type=_int_type("mode count", 1), default=8, metavar="N",
+    p.add_argument("--modes", type=_int_type("mode count", 1, 200), default=8, metavar="N",
                    help="number of damped modes to track and report (lowest by frequency at the first speed; default 8)")
     p.add_argument("--method", choices=("auto", "dense", "sparse", "projected"), default="auto",
                    help="eigensolver: dense (all eigenvalues), sparse (shift-invert Arnoldi with banded LU), "
@@ -408,7 +408,7 @@ def _chart_args(p):
                    help="largest heat ratio searched; a thermal mode stable up to H counts as having no "
                    "threshold (default 1e4)")
     add_hotspots_option(p)
-    p.add_argument("--workers", type=_int_type("worker count", 1), default=1, metavar="N",
+    p.add_argument("--workers", type=_int_type("worker count", 1, 64), default=1, metavar="N",
                    help="processes to spread the speeds over (default 1: in process)")
     add_compare_option(p, "its governing thresholds are summarised too, and the plot draws them over the "
                        "first machine's (Eckert et al., Fig. 11: before / after); it needs the same hot-spot names")

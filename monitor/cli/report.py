@@ -58,8 +58,8 @@ def cmd_report(args) -> int:
     for w in args.whatif:
         if not w.exists():
             raise CliError(f"--whatif {str(w)!r} does not exist")
-    if args.campbell_points < 0 or args.campbell_points == 1:
-        raise CliError(f"--campbell-points {args.campbell_points}: use 0 (skip) or >= 2")
+    if args.campbell_points < 0 or args.campbell_points == 1 or args.campbell_points > 1000:
+        raise CliError(f"--campbell-points {args.campbell_points}: use 0 (skip) or 2 to 1000")
     chromium = None
     if args.pdf:
         chromium = find_chromium()

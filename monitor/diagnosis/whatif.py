@@ -46,7 +46,6 @@ from __future__ import annotations
 import copy
 import math
 import tempfile
-import tomllib
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -55,6 +54,7 @@ import numpy as np
 import model
 from spiralwatch_errors import MachineFileError, SpiralwatchError
 from model.thermal import mechanism_name, mechanism_order
+from model.tomlio import read_toml
 
 RPM = math.pi / 30.0
 COEFF_KEYS = ("kxx", "kxy", "kyx", "kyy", "cxx", "cxy", "cyx", "cyy", "mxx", "mxy", "myx", "myy")
@@ -183,13 +183,7 @@ def parse_modification(data: dict, source: str = "<modification>") -> Modificati
 
 def load_modification(path) -> Modification:
     p = Path(path)
-    try:
-        data = tomllib.loads(p.read_text())
-    except tomllib.TOMLDecodeError as err:
-        raise WhatIfError(f"{p}: not valid TOML: {err}") from err
-    except OSError as err:
-        raise WhatIfError(f"cannot read {p}: {err}") from err
-    return parse_modification(data, str(p))
+    return parse_modification(read_toml(p, "modification file", WhatIfError), str(p))
 
 
 # --------------------------------------------------------------------------- TOML writing
@@ -257,16 +251,15 @@ def _machine_path(spec) -> Path | None:
 
 def _is_ross_based(path: Path) -> bool:
     try:
-        data = tomllib.loads(path.read_text())
-    except (OSError, tomllib.TOMLDecodeError):
+        data = read_toml(path, "machine file")
+    except MachineFileError:
         return False
     return "ross" in data.get("machine", {}) or "ross_version" in data or any(k.startswith("ShaftElement_") for k in data)
 
 
 def _shift_span(path: Path, span: dict) -> tuple[str, list[str]]:
     """Edited machine-file text with one bearing moved; returns (text, notes)."""
-    data = tomllib.loads(path.read_text())
-    data = copy.deepcopy(data)
+    data = copy.deepcopy(read_toml(path, "machine file"))
     notes = []
     bearings = data.get("bearing", [])
     names = [b.get("name") for b in bearings]
