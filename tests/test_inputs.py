@@ -4,8 +4,11 @@ TypeError, IndexError or EOFError."""
 
 from __future__ import annotations
 
+import json
 import os
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -185,3 +188,226 @@ def test_files_that_are_not_npz_archives(tmp_path):
 def test_a_good_matrix_file_still_loads():
     system = load_matrices(NPZ)
     assert system.n == 28 and len(system.hotspots) >= 1
+
+
+# --------------------------------------------------------------------------- recordings
+
+def _csv_base(n=20):
+    rows = ["time,probe,amplitude,phase,speed"]
+    rows += [f"{1.7e9 + 10 * i},A,{10 + i},{20 + i},3000" for i in range(n)]
+    return "\n".join(rows) + "\n"
+
+
+@pytest.mark.parametrize("bad,reason", [
+    ('1.8e9,A,"12,3,3000', "a quoted field is not closed on its line"),
+    ("1.8e9,A," + "9" * 200_000 + ",3,3000", "field larger than field limit"),
+    ("1e300,A,1,1,1", "time out of range"),
+    ("-1e300,A,1,1,1", "time out of range"),
+    ("1.8e9,A,1e300,1,1", "amplitude too large"),
+    ("1.8e9,A,1,1,1e9", "speed too large"),
+])
+def test_csv_bad_rows_are_counted_rejects(tmp_path, bad, reason):
+    from monitor.io.csvfile import read_csv
+
+    f = _write(tmp_path, _csv_base() + bad + "\n1.9e9,A,5,5,3000\n", "r.csv")
+    rec = read_csv(f)
+    assert len(rec.samples) == 21  # the row after the bad one is still read
+    assert sum(rec.report.rejected.values()) == 1
+    assert reason in json.dumps(rec.report.rejected) + json.dumps(rec.report.examples)
+
+
+def test_write_csv_survives_times_datetime_cannot_hold(tmp_path):
+    from monitor.io.csvfile import _iso_ms, read_csv, write_csv
+
+    assert _iso_ms(1e300) == _iso_ms(-1e20) == _iso_ms(float("nan")) == ""
+    from monitor.io.records import Sample
+
+    rows = [Sample(1e12, "A", 1.0, 2.0, 3000.0, "good"), Sample(2e12, "A", 1.0, 2.0, 3000.0, "good")]
+    write_csv(tmp_path / "o.csv", rows)
+    assert read_csv(tmp_path / "o.csv").report.rejected == {"time out of range": 2}
+
+
+def _crafted_mcap(path, payloads):
+    from mcap.writer import Writer
+
+    from monitor.io.records import TOPIC_VECTORS
+    from monitor.io.schemas import BUILTIN_SCHEMAS, MESSAGE_ENCODING, SCHEMA_ENCODING
+
+    name, schema = BUILTIN_SCHEMAS[TOPIC_VECTORS]
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        sid = w.register_schema(name=name, encoding=SCHEMA_ENCODING, data=json.dumps(schema).encode())
+        cid = w.register_channel(topic=TOPIC_VECTORS, message_encoding=MESSAGE_ENCODING, schema_id=sid)
+        for k, data in enumerate(payloads):
+            w.add_message(channel_id=cid, log_time=int(1.7e18) + k, publish_time=int(1.7e18) + k, data=data)
+        w.finish()
+
+
+def _vec(t, a=10.0, **kw):
+    d = {"version": 1, "t_s": t, "probe": "A", "amplitude_um_pp": a, "phase_lag_deg": 20.0, "speed_rpm": 3000.0,
+         "quality": "good"}
+    d.update(kw)
+    return json.dumps(d).encode()
+
+
+def test_mcap_bad_messages_are_counted_and_the_file_stays_readable(tmp_path):
+    from monitor.io.mcapfile import read_mcap
+
+    bad = [b'{"a": ' + b"[" * 100_000 + b"]}", _vec(1.7e9 + 1, a=10**400), _vec(1e300), _vec(float("inf")),
+           _vec(1.7e9 + 2, a=1e300), _vec(1.7e9 + 3, speed_rpm=-(10**30))]
+    good = [_vec(1.7e9 + 10 + i) for i in range(5)]
+    f = tmp_path / "bad.mcap"
+    _crafted_mcap(f, bad + good)
+    rec = read_mcap(f)
+    assert len(rec.samples) == 5
+    rej = rec.report.rejected
+    assert rej.get("malformed message") == 2  # the nesting and the integer beyond the float range
+    assert rej.get("time out of range") == 1 and rej.get("nan") == 1 and rej.get("amplitude too large") == 1
+    assert "nested too deeply" in json.dumps(rec.report.examples)
+
+
+def test_mcap_writer_refuses_times_out_of_range_clearly(tmp_path):
+    from monitor.io.mcapfile import _ns
+    from monitor.io.records import DataError
+
+    for t in (1e300, -1.0, float("inf"), 2e10):
+        with pytest.raises(DataError, match="MCAP"):
+            _ns(t)
+    assert _ns(1.5) == 1_500_000_000
+
+
+def test_atomic_outputs_respect_the_umask(tmp_path):
+    from monitor.io.atomic import atomic_path
+
+    old = os.umask(0o027)
+    try:
+        with atomic_path(tmp_path / "o.txt") as t:
+            Path(t).write_text("x")
+    finally:
+        os.umask(old)
+    assert (tmp_path / "o.txt").stat().st_mode & 0o777 == 0o640
+
+
+@pytest.mark.parametrize("argv,match", [
+    (["model", "campbell", "tg450", "--modes", "1000000"], "mode count 1000000 must be <= 200"),
+    (["model", "chart", "tg450", "--workers", "100000"], "worker count 100000 must be <= 64"),
+])
+def test_option_bounds(argv, match, capsys):
+    from monitor.cli import main
+
+    assert main(argv) == 2
+    assert match in capsys.readouterr().err
+
+
+def test_whatif_pointing_at_a_binary_file(tmp_path, capsys):
+    from monitor.cli import main
+
+    rec = tmp_path / "r.csv"
+    rec.write_text(_csv_base())
+    f = _write(tmp_path, os.urandom(64) + b"\xff\xfe", "w.toml")
+    assert main(["diagnose", str(rec), "--machine", "tg450", "--whatif", str(f)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "spiralwatch: error: modification file" in err and "not UTF-8" in err
+
+
+# --------------------------------------------------------------------------- mutation properties
+
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+from monitor.io.records import DataError  # noqa: E402
+
+MUTATIONS = settings(max_examples=int(os.environ.get("SPIRALWATCH_PROPERTY_EXAMPLES", "25")), deadline=None,
+                     derandomize=bool(os.environ.get("CI")), database=None,
+                     suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+
+
+@st.composite
+def mutated(draw, base: bytes):
+    """``base`` with bytes replaced, inserted or cut (the kinds of damage a file gets)."""
+    b = bytearray(base)
+    for _ in range(draw(st.integers(1, 6))):
+        op = draw(st.sampled_from(["flip", "insert", "cut", "truncate"]))
+        i = draw(st.integers(0, max(len(b) - 1, 0)))
+        if op == "flip" and b:
+            b[i] = draw(st.integers(0, 255))
+        elif op == "insert":
+            b[i:i] = draw(st.sampled_from([b'"', b",", b"\n", b"[", b"{", b"=", b"1e999", b"-", b"\x00", b"nan",
+                                           b"[" * 200, b"9" * 400, "é".encode()]))
+        elif op == "cut":
+            del b[i:i + draw(st.integers(1, 50))]
+        else:
+            del b[i:]
+    return bytes(b)
+
+
+CSV_BASE = _csv_base(8).encode()
+
+
+@MUTATIONS
+@given(data=mutated(CSV_BASE))
+def test_csv_mutations_raise_only_data_error(tmp_path_factory, data):
+    from monitor.io.csvfile import read_csv
+
+    f = tmp_path_factory.mktemp("csv") / "r.csv"
+    f.write_bytes(data)
+    try:
+        rec = read_csv(f)
+    except DataError:
+        return
+    assert len(rec.samples) + sum(rec.report.rejected.values()) <= data.count(b"\n") + 1
+
+
+def _mcap_base():
+    buf = Path(tempfile.mkdtemp()) / "b.mcap"
+    _crafted_mcap(buf, [_vec(1.7e9 + i) for i in range(6)])
+    return buf.read_bytes()
+
+
+@MUTATIONS
+@given(data=mutated(_mcap_base()))
+def test_mcap_mutations_raise_only_data_error(tmp_path_factory, data):
+    from monitor.io.mcapfile import read_mcap
+
+    f = tmp_path_factory.mktemp("mcap") / "r.mcap"
+    f.write_bytes(data)
+    try:
+        read_mcap(f)
+    except DataError:
+        pass
+
+
+MACHINE_BASE = BASE.encode()
+ROSS_BASE = ROSS.encode()
+
+
+@MUTATIONS
+@given(data=st.one_of(mutated(MACHINE_BASE), mutated(ROSS_BASE)))
+def test_toml_mutations_raise_only_machine_file_errors(tmp_path_factory, data):
+    f = tmp_path_factory.mktemp("toml") / "m.toml"
+    f.write_bytes(data)
+    try:
+        load_machine(f)
+    except SpiralwatchError:  # MachineFileError, or ModelError/SolverError of an absurd but parseable machine
+        pass
+
+
+@MUTATIONS
+@given(data=mutated(NPZ.read_bytes()), key=st.sampled_from(sorted(_arrays())),
+       value=st.sampled_from(["drop", "empty", "str", "nan", "shape"]))
+def test_npz_mutations_raise_only_machine_file_errors(tmp_path_factory, data, key, value):
+    d = tmp_path_factory.mktemp("npz")
+    (d / "bytes.npz").write_bytes(data)
+    arrays = _arrays()
+    if value == "drop":
+        arrays.pop(key)
+    else:
+        arrays[key] = {"empty": np.zeros(0), "str": np.asarray(arrays[key]).astype(str),
+                       "nan": np.full(np.shape(arrays[key]), np.nan), "shape": np.ones((2, 3))}[value]
+    _save(d, arrays, "arrays.npz")
+    for name in ("bytes.npz", "arrays.npz"):
+        try:
+            load_matrices(d / name)
+        except SpiralwatchError:
+            pass
