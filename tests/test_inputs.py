@@ -411,3 +411,34 @@ def test_npz_mutations_raise_only_machine_file_errors(tmp_path_factory, data, ke
             load_matrices(d / name)
         except SpiralwatchError:
             pass
+
+
+# --------------------------------------------------------------------------- what the reader tells
+
+def test_replay_reports_the_rows_rejected_while_reading(tmp_path, capsys):
+    from monitor.apps.replay import replay, summary_text
+
+    f = _write(tmp_path, _csv_base(30).replace("amplitude,phase", "amplitude_um_pp,phase_lag_deg")
+               + "1.8e9,A,abc,1,3000\n", "r.csv")
+    res = replay(f, out_dir=None, rrd=False, diagnose=False)
+    assert res.n_samples == 30 and res.read_rejected == {"malformed row": 1}
+    assert res.to_dict()["read_examples"]["malformed row"][0].startswith("row 32")
+    assert "1 rejected while reading the file: malformed row 1 (row 32" in summary_text(res)
+
+
+def test_unitless_and_negative_phase_columns_warn(tmp_path):
+    from monitor.io.csvfile import UnitWarning, read_csv
+
+    text = "time,probe,amplitude,phase,speed\n" + "".join(f"{1.7e9 + i},A,10,{-20 - i},3000\n" for i in range(4))
+    with pytest.warns(UnitWarning) as got:
+        read_csv(_write(tmp_path, text, "r.csv"))
+    msgs = [str(w.message) for w in got]
+    assert any("assumed um peak-to-peak" in m for m in msgs)
+    assert any("assumed degrees of phase lag" in m for m in msgs)
+    assert any("phase lead or signed phase" in m for m in msgs)
+    import warnings as _w
+
+    with _w.catch_warnings():
+        _w.simplefilter("error")
+        ok = text.replace("amplitude,phase", "amp (um pp),phase (deg lag)").replace(",-", ",")
+        assert len(read_csv(_write(tmp_path, ok, "ok.csv")).samples) == 4

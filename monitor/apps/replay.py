@@ -42,6 +42,8 @@ class ReplayResult:
     outputs: dict = field(default_factory=dict)
     seconds: float = 0.0
     estimates: tuple = ()  # the logged estimates (one per estimate_every_s and per state change)
+    read_rejected: dict = field(default_factory=dict)  # reason -> rows/messages rejected while reading
+    read_examples: dict = field(default_factory=dict)  # reason -> first locations ("row 17", "message 3")
 
     def to_dict(self) -> dict:
         return {
@@ -53,6 +55,7 @@ class ReplayResult:
             "diagnosis": self.diagnosis.to_dict() if self.diagnosis is not None else None,
             "diagnosis_error": self.diagnosis_error or None,
             "outputs": {k: str(v) for k, v in self.outputs.items()}, "seconds": self.seconds,
+            "read_rejected": dict(self.read_rejected), "read_examples": {k: list(v) for k, v in self.read_examples.items()},
         }
 
     def to_frame(self):
@@ -251,6 +254,8 @@ def replay(
         recording=str(path), machine=machine_name, n_samples=done, rejected=dict(counters.get("rejected", {})),
         states=tuple(states), alarms=tuple(alarms), final=final, segments=tracker.segments, diagnosis=diag,
         diagnosis_error=diag_err, outputs=outputs, seconds=time.perf_counter() - t_start, estimates=tuple(est_log),
+        read_rejected=dict(rec.report.rejected) if rec.report is not None else {},
+        read_examples=dict(rec.report.examples) if rec.report is not None else {},
     )
 
 
@@ -293,6 +298,9 @@ def summary_text(res: ReplayResult) -> str:
     """A short plain-language summary: what was found, when, how sure."""
     out = [f"{Path(res.recording).name}: {res.n_samples} samples replayed in {res.seconds:.1f} s"
            + (f" ({sum(res.rejected.values())} rejected: {res.rejected})" if res.rejected else "")]
+    if res.read_rejected:
+        out.append(f"  {sum(res.read_rejected.values())} rejected while reading the file: " + "; ".join(
+            f"{why} {n} ({', '.join(res.read_examples.get(why, [])[:3])})" for why, n in res.read_rejected.items()))
     confirmed = [a for a in res.alarms if a.kind == "confirmed"]
     segs = [a for a in res.alarms if a.kind == "segment"]
     if len(segs) > 6:  # a run-up or run-down: one line instead of one per speed step

@@ -5,13 +5,13 @@ from __future__ import annotations
 import datetime as dt
 import math
 import re
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from model.thermal import mechanism_name, mechanism_order
+from model.tomlio import read_toml
 from spiralwatch_errors import SpiralwatchError
 
 RPM = math.pi / 30.0
@@ -347,14 +347,8 @@ _TOP = ("scenario", "sampling", "storage", "unbalance", "unbalance_target", "hot
 def load_scenario(path) -> Scenario:
     """Read and check a scenario TOML file (docs/scenario.md)."""
     path = Path(path)
-    try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as err:
-        raise ScenarioError(f"cannot read scenario {path}: {err}") from err
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
-        raise ScenarioError(f"{path}: not valid TOML: {err}") from err
+    data = read_toml(path, "scenario", ScenarioError)  # a regular file, UTF-8, TOML, not nested too deeply
+    text = path.read_text(encoding="utf-8")
     return parse_scenario(data, source=str(path), base_dir=str(path.parent), text=text)
 
 

@@ -31,6 +31,7 @@ import json
 import math
 import os
 import sys
+import warnings
 
 # One BLAS thread unless the user says otherwise: spiralwatch's dense solves are small
 # and OpenBLAS threads on a busy 2-core machine slow them down by an order of magnitude.
@@ -422,6 +423,7 @@ def _load_plugins():
 def main(argv=None) -> int:
     """Entry point of the ``spiralwatch`` console script; returns the exit code."""
     _load_plugins()
+    warnings.showwarning = lambda message, *a, **k: warn(str(message))  # one line each, no source echo
     parser = build_parser()
     try:
         args = parser.parse_args(argv)

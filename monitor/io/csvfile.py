@@ -22,6 +22,7 @@ from __future__ import annotations
 import csv
 import math
 import re
+import warnings
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -151,6 +152,26 @@ def _classify_wide(index, header):
     if not probe:
         return None
     return _make_col(index, header, role, probe, toks[i + 1:] + unit)
+
+
+class UnitWarning(UserWarning):
+    """A CSV column whose unit or convention the reader had to assume."""
+
+
+def _assumed(col, path) -> None:
+    """Warn when an amplitude or phase header leaves its convention unsaid."""
+    u = set(col.units)
+    if col.role == "amplitude":
+        length = bool(u & {"um", "µm", "μm", "micron", "microns", "micrometer", "micrometers", "micrometre", "mil",
+                           "mils"})
+        kind = bool(u & {"pp", "pkpk", "p", "pk", "peak", "0", "rms"})
+        if not (length and kind):
+            warnings.warn(f"{path}: amplitude column {col.header!r} does not say its unit; assumed "
+                          f"{'' if length else 'um '}{'' if kind else 'peak-to-peak'} (write e.g. "
+                          f"'{col.header} (um pp)')", UnitWarning, stacklevel=3)
+    elif col.role == "phase" and not u & {"lag", "lead", "lag_deg"}:
+        warnings.warn(f"{path}: phase column {col.header!r} does not say lag or lead; assumed degrees of phase lag "
+                      f"(API 670; write e.g. '{col.header} (deg lag)')", UnitWarning, stacklevel=3)
 
 
 def _make_col(index, header, role, probe, units):
@@ -399,6 +420,7 @@ def read_csv(path, *, layout: str = "auto", probes=None, speed_rpm: float | None
     ncols = len(header)
     cand = []  # (t, probe, A, phi, speed, quality, where)
     last_speed = None
+    phase_seen: dict = {}  # phase column header -> [values read, negative values]
 
     def speed_of(cells, where):
         nonlocal last_speed
@@ -430,6 +452,9 @@ def read_csv(path, *, layout: str = "auto", probes=None, speed_rpm: float | None
         return t
 
     def fix_phase(col, v):
+        seen = phase_seen.setdefault(col.header, [0, 0])
+        seen[0] += 1
+        seen[1] += v < 0
         v *= col.scale
         if col.offset_lead:
             v = (-v) % 360.0
@@ -439,6 +464,7 @@ def read_csv(path, *, layout: str = "auto", probes=None, speed_rpm: float | None
         pcol = _one(roles, "probe", path)
         acol = _one(roles, "amplitude", path)
         phcol = _one(roles, "phase", path)
+        _assumed(acol, path), _assumed(phcol, path)
         qcol = _one(roles, "quality", path, required=False)
         for line, cells in rows:
             where = f"row {line}"
@@ -484,6 +510,8 @@ def read_csv(path, *, layout: str = "auto", probes=None, speed_rpm: float | None
                     raise DataError(f"{path}: probe {p!r} has an {other} column ({d[other].header!r}) "
                                     f"but no {role} column")
         gq = _one(roles, "quality", path, required=False, what="status")
+        for d in per.values():
+            _assumed(d["amplitude"], path), _assumed(d["phase"], path)
         for line, cells in rows:
             where = f"row {line}"
             t = row_time(cells, where)
@@ -509,6 +537,11 @@ def read_csv(path, *, layout: str = "auto", probes=None, speed_rpm: float | None
                 qtxt = _cell(cells, d["quality"]) if "quality" in d else ""
                 q = _quality(qtxt) if qtxt.strip() else gqual
                 cand.append((t, p, a * d["amplitude"].scale, fix_phase(d["phase"], ph), sp, q, where))
+    for head, (n_read, n_neg) in phase_seen.items():
+        if n_read >= 3 and n_neg == n_read:
+            warnings.warn(f"{path}: every value of phase column {head!r} is negative ({n_read} values): phase lead "
+                          "or signed phase (-180..180)? spiralwatch reads phase lag 0..360; say 'lead' in the "
+                          "header, or convert", UnitWarning, stacklevel=2)
     cand = _maybe_reverse(cand)
     validator = SampleValidator(counter, probes)
     good = [c[:6] for c in cand if validator.check(*c)]
