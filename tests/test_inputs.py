@@ -442,3 +442,30 @@ def test_unitless_and_negative_phase_columns_warn(tmp_path):
         _w.simplefilter("error")
         ok = text.replace("amplitude,phase", "amp (um pp),phase (deg lag)").replace(",-", ",")
         assert len(read_csv(_write(tmp_path, ok, "ok.csv")).samples) == 4
+
+
+@pytest.mark.parametrize("layout", ["long", "wide"])
+def test_csv_round_trip_keeps_the_metadata(tmp_path, layout):
+    from monitor.io.csvfile import read_csv, write_csv
+    from monitor.io.records import Metadata, ProbeInfo, Recording
+    from monitor.io.mcapfile import samples_frame
+
+    md = Metadata(machine="tg450", probes=(ProbeInfo("NDE X", z_m=11.3, angle_deg=45.0, kind="relative", bearing="NDE"),
+                                           ProbeInfo("B", kind="absolute")),
+                  start_time=1.6e9, source="historian export\nline 2", description="brushes in, 3600 rpm",
+                  extra={"operator": "x", "n": 3})
+    rows = [(1.6e9 + 10 * i, p, 10.0 + i, 20.0, 3600.0, "good") for i in range(3) for p in ("NDE X", "B")]
+    rec = Recording(samples=samples_frame(rows), events=(), metadata=md, truth=None)
+    write_csv(tmp_path / "r.csv", rec, layout=layout)
+    back = read_csv(tmp_path / "r.csv")
+    assert back.metadata == md
+    assert len(back.samples) == 6
+
+
+def test_an_unreadable_metadata_line_warns_and_is_ignored(tmp_path):
+    from monitor.io.csvfile import METADATA_PREFIX, UnitWarning, read_csv
+
+    text = METADATA_PREFIX + "{not json\n" + _csv_base().replace("amplitude,phase", "amplitude_um_pp,phase_lag_deg")
+    with pytest.warns(UnitWarning, match="metadata comment line is unreadable"):
+        rec = read_csv(_write(tmp_path, text, "r.csv"))
+    assert len(rec.samples) == 20

@@ -20,6 +20,7 @@ same validation as MCAP samples (:class:`monitor.io.mcapfile.SampleValidator`).
 from __future__ import annotations
 
 import csv
+import json
 import math
 import re
 import warnings
@@ -29,6 +30,8 @@ from pathlib import Path
 from monitor.io.mcapfile import (
     ReadCounter,
     SampleValidator,
+    _decode_metadata,
+    _metadata_dict,
     _sample_tuples,
     samples_frame,
 )
@@ -36,6 +39,9 @@ from monitor.io.records import DataError, Metadata, ProbeInfo, Recording
 from monitor.io.atomic import atomic_path
 
 __all__ = ["read_csv", "write_csv", "parse_time", "LONG_HEADER"]
+
+#: prefix of the comment line in which write_csv keeps the recording's metadata (JSON)
+METADATA_PREFIX = "# spiralwatch-metadata: "
 
 #: header of write_csv(layout="long")
 LONG_HEADER = ("time", "t_s", "probe", "amplitude_um_pp", "phase_lag_deg", "speed_rpm", "quality")
@@ -304,6 +310,7 @@ def _rows(path):
         hi += 1
     if hi >= len(lines):
         raise DataError(f"{path}: no header line (the file is empty or only comments)")
+    meta = [ln[len(METADATA_PREFIX):] for ln in lines[:hi] if ln.startswith(METADATA_PREFIX)]
     head = lines[hi]
     counts = {d: head.count(d) for d in (",", ";", "\t", "|")}
     delim = max(counts, key=counts.get)
@@ -323,7 +330,20 @@ def _rows(path):
         if cells[0].lstrip().startswith("#"):
             continue
         out.append((line, cells))
-    return header, out, delim, hi + 1, bad
+    return header, out, delim, hi + 1, bad, meta[0] if meta else None
+
+
+def _read_metadata(text, path):
+    """The Metadata a write_csv comment line holds, or None (with a warning if unreadable)."""
+    try:
+        d = json.loads(text)
+        if not isinstance(d, dict):
+            raise TypeError("not a JSON object")
+        return _decode_metadata(d)
+    except (ValueError, TypeError, KeyError, AttributeError, RecursionError) as err:
+        warnings.warn(f"{path}: the spiralwatch-metadata comment line is unreadable ({str(err)[:100]}); ignored",
+                      UnitWarning, stacklevel=3)
+        return None
 
 
 def _detect(header, layout):
@@ -404,7 +424,10 @@ def read_csv(path, *, layout: str = "auto", probes=None, speed_rpm: float | None
     rejected row or sample with its row number.
     """
     path = Path(path)
-    header, rows, delim, header_line, unsplit = _rows(path)
+    header, rows, delim, header_line, unsplit, meta_text = _rows(path)
+    meta = _read_metadata(meta_text, path) if meta_text is not None else None
+    if probes is None and meta is not None and meta.probes:
+        probes = meta.probe_names()
     layout, roles, wide_cols = _detect(header, layout)
     num = _Num(decimal_comma=(delim != ","))
     counter = ReadCounter(str(path))
@@ -545,8 +568,11 @@ def read_csv(path, *, layout: str = "auto", probes=None, speed_rpm: float | None
     cand = _maybe_reverse(cand)
     validator = SampleValidator(counter, probes)
     good = [c[:6] for c in cand if validator.check(*c)]
-    names = list(dict.fromkeys(probes if probes is not None else [c[1] for c in good]))
-    md = Metadata(machine="", probes=tuple(ProbeInfo(n) for n in names), source=f"csv:{path.name}")
+    if meta is not None:
+        md = meta
+    else:
+        names = list(dict.fromkeys(probes if probes is not None else [c[1] for c in good]))
+        md = Metadata(machine="", probes=tuple(ProbeInfo(n) for n in names), source=f"csv:{path.name}")
     return Recording(samples=samples_frame(good), events=(), metadata=md, truth=None, report=counter.report())
 
 
@@ -596,9 +622,12 @@ def write_csv(path, recording_or_samples, *, layout: str = "long") -> int:
     """
     rec = recording_or_samples
     order = []
+    meta_line = None
     if isinstance(rec, Recording):
         if rec.metadata is not None:
             order = list(rec.metadata.probe_names())
+            meta_line = METADATA_PREFIX + json.dumps(_metadata_dict(rec.metadata), allow_nan=False,
+                                                     separators=(",", ":"))
         rows = _sample_tuples(rec.samples)
     else:
         rows = _sample_tuples(rec)
@@ -607,6 +636,8 @@ def write_csv(path, recording_or_samples, *, layout: str = "long") -> int:
     path = Path(path)
     with atomic_path(path) as tmp, open(tmp, "w", newline="", encoding="utf-8") as f:
         w = csv.writer(f, lineterminator="\n")
+        if meta_line is not None:
+            f.write(meta_line + "\n")
         if layout == "long":
             w.writerow(LONG_HEADER)
             for t, p, a, ph, sp, q in rows:
