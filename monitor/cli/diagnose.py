@@ -42,7 +42,7 @@ def _args(p):
                    help="longest spiral period accepted, hours (default 12; slower motion is drift)")
     p.add_argument("--hotspots", metavar="LIST", help="comma list: restrict the candidate hot spots")
     p.add_argument("--mechanisms", metavar="LIST", help="comma list: restrict the mechanisms")
-    p.add_argument("--uncertainty", type=_int_type("--uncertainty", 1), metavar="N",
+    p.add_argument("--uncertainty", type=_int_type("--uncertainty", 1, 1000), metavar="N",
                    help="also diagnose on N machines with bearing and pedestal values drawn within "
                         "--uncertainty-sd (log-normal); prints how often the answer holds and the spread of the "
                         "margin, h* and q (monitor/apps/uncertainty.py)")
@@ -50,7 +50,7 @@ def _args(p):
                    help="log-normal standard deviations of every bearing/seal coefficient and of every pedestal "
                         "value (default 0.1,0.1: about +-10 %%)")
     p.add_argument("--scheduler", metavar="ADDRESS", help="--uncertainty on this Dask scheduler (tcp://host:8786)")
-    p.add_argument("--workers", type=_int_type("--workers", 0), default=0, metavar="N",
+    p.add_argument("--workers", type=_int_type("--workers", 0, 64), default=0, metavar="N",
                    help="--uncertainty on a local Dask cluster of N worker processes (default 0: serial)")
     add_json_option(p)
 
