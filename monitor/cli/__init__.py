@@ -31,6 +31,7 @@ import json
 import math
 import os
 import sys
+import warnings
 
 # One BLAS thread unless the user says otherwise: spiralwatch's dense solves are small
 # and OpenBLAS threads on a busy 2-core machine slow them down by an order of magnitude.
@@ -165,14 +166,16 @@ def _float_type(what: str, *, gt: float | None = None, ge: float | None = None):
     return conv
 
 
-def _int_type(what: str, lo: int):
+def _int_type(what: str, lo: int, hi: int | None = None):
     def conv(text: str) -> int:
         try:
             v = int(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{what} {text!r} is not a whole number") from None
+            raise argparse.ArgumentTypeError(f"{what} {text[:40]!r} is not a whole number") from None
         if v < lo:
             raise argparse.ArgumentTypeError(f"{what} {v} must be >= {lo}")
+        if hi is not None and v > hi:
+            raise argparse.ArgumentTypeError(f"{what} {v} must be <= {hi}")
         return v
 
     return conv
@@ -421,6 +424,7 @@ def _load_plugins():
 def main(argv=None) -> int:
     """Entry point of the ``spiralwatch`` console script; returns the exit code."""
     _load_plugins()
+    warnings.showwarning = lambda message, *a, **k: warn(str(message))  # one line each, no source echo
     parser = build_parser()
     try:
         args = parser.parse_args(argv)

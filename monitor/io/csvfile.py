@@ -20,14 +20,18 @@ same validation as MCAP samples (:class:`monitor.io.mcapfile.SampleValidator`).
 from __future__ import annotations
 
 import csv
+import json
 import math
 import re
+import warnings
 from datetime import datetime, timezone
 from pathlib import Path
 
 from monitor.io.mcapfile import (
     ReadCounter,
     SampleValidator,
+    _decode_metadata,
+    _metadata_dict,
     _sample_tuples,
     samples_frame,
 )
@@ -35,6 +39,9 @@ from monitor.io.records import DataError, Metadata, ProbeInfo, Recording
 from monitor.io.atomic import atomic_path
 
 __all__ = ["read_csv", "write_csv", "parse_time", "LONG_HEADER"]
+
+#: prefix of the comment line in which write_csv keeps the recording's metadata (JSON)
+METADATA_PREFIX = "# spiralwatch-metadata: "
 
 #: header of write_csv(layout="long")
 LONG_HEADER = ("time", "t_s", "probe", "amplitude_um_pp", "phase_lag_deg", "speed_rpm", "quality")
@@ -153,6 +160,26 @@ def _classify_wide(index, header):
     return _make_col(index, header, role, probe, toks[i + 1:] + unit)
 
 
+class UnitWarning(UserWarning):
+    """A CSV column whose unit or convention the reader had to assume."""
+
+
+def _assumed(col, path) -> None:
+    """Warn when an amplitude or phase header leaves its convention unsaid."""
+    u = set(col.units)
+    if col.role == "amplitude":
+        length = bool(u & {"um", "µm", "μm", "micron", "microns", "micrometer", "micrometers", "micrometre", "mil",
+                           "mils"})
+        kind = bool(u & {"pp", "pkpk", "p", "pk", "peak", "0", "rms"})
+        if not (length and kind):
+            warnings.warn(f"{path}: amplitude column {col.header!r} does not say its unit; assumed "
+                          f"{'' if length else 'um '}{'' if kind else 'peak-to-peak'} (write e.g. "
+                          f"'{col.header} (um pp)')", UnitWarning, stacklevel=3)
+    elif col.role == "phase" and not u & {"lag", "lead", "lag_deg"}:
+        warnings.warn(f"{path}: phase column {col.header!r} does not say lag or lead; assumed degrees of phase lag "
+                      f"(API 670; write e.g. '{col.header} (deg lag)')", UnitWarning, stacklevel=3)
+
+
 def _make_col(index, header, role, probe, units):
     c = _Col(index, header, role, probe, units)
     u = set(units)
@@ -247,32 +274,76 @@ def _open_text(path):
         return raw.decode("cp1252", errors="replace")
 
 
+def _split_lines(lines, delim, first):
+    """(line number, cells) of each line, or (line number, None, reason) when the CSV
+    module cannot split it. One physical line is one row: a quote left open (or a field
+    over ``csv.field_size_limit()``, 128 KiB) spoils that row only, not the rest of the file."""
+    out = []
+    reader = csv.reader(lines, delimiter=delim)
+    try:
+        rows = list(reader)
+    except csv.Error:
+        rows = None
+    fast = rows is not None and len(rows) == len(lines) and not lines[-1].count('"') % 2
+    if fast and not any("\n" in c or "\r" in c for r in rows for c in r):
+        return [(first + i, cells, None) for i, cells in enumerate(rows)]
+    for i, line in enumerate(lines):  # slow path: something spans lines or breaks the reader
+        try:
+            cells = next(csv.reader((line.rstrip("\r\n"),), delimiter=delim), [])
+        except csv.Error as err:
+            out.append((first + i, None, f"cannot split the row: {err}"))
+            continue
+        if line.count('"') % 2:
+            out.append((first + i, None, "a quoted field is not closed on its line"))
+            continue
+        out.append((first + i, cells, None))
+    return out
+
+
 def _rows(path):
-    """(line number, list of cells) of the data lines, the header, the delimiter."""
+    """(header, [(line number, cells)], delimiter, header line, [(line number, reason)])
+    of the data lines; rows the CSV module cannot split are returned as rejects."""
     text = _open_text(path)
-    lines = text.splitlines(keepends=True)
+    lines = text.splitlines()
     hi = 0
     while hi < len(lines) and (not lines[hi].strip() or lines[hi].lstrip().startswith("#")):
         hi += 1
     if hi >= len(lines):
         raise DataError(f"{path}: no header line (the file is empty or only comments)")
+    meta = [ln[len(METADATA_PREFIX):] for ln in lines[:hi] if ln.startswith(METADATA_PREFIX)]
     head = lines[hi]
     counts = {d: head.count(d) for d in (",", ";", "\t", "|")}
     delim = max(counts, key=counts.get)
     if counts[delim] == 0:
         delim = ","
-    reader = csv.reader(lines[hi:], delimiter=delim)
-    header = [h.strip() for h in next(reader)]
-    base = hi  # reader.line_num counts from the header
-    out = []
-    for cells in reader:
-        line = base + reader.line_num
+    split = _split_lines(lines[hi:], delim, hi + 1)
+    if split[0][1] is None:
+        raise DataError(f"{path}: cannot read the header line {hi + 1}: {split[0][2]}")
+    header = [h.strip() for h in split[0][1]]
+    out, bad = [], []
+    for line, cells, why in split[1:]:
+        if cells is None:
+            bad.append((line, why))
+            continue
         if not cells or all(not c.strip() for c in cells):
             continue
         if cells[0].lstrip().startswith("#"):
             continue
         out.append((line, cells))
-    return header, out, delim, base + 1
+    return header, out, delim, hi + 1, bad, meta[0] if meta else None
+
+
+def _read_metadata(text, path):
+    """The Metadata a write_csv comment line holds, or None (with a warning if unreadable)."""
+    try:
+        d = json.loads(text)
+        if not isinstance(d, dict):
+            raise TypeError("not a JSON object")
+        return _decode_metadata(d)
+    except (ValueError, TypeError, KeyError, AttributeError, RecursionError) as err:
+        warnings.warn(f"{path}: the spiralwatch-metadata comment line is unreadable ({str(err)[:100]}); ignored",
+                      UnitWarning, stacklevel=3)
+        return None
 
 
 def _detect(header, layout):
@@ -353,10 +424,15 @@ def read_csv(path, *, layout: str = "auto", probes=None, speed_rpm: float | None
     rejected row or sample with its row number.
     """
     path = Path(path)
-    header, rows, delim, header_line = _rows(path)
+    header, rows, delim, header_line, unsplit, meta_text = _rows(path)
+    meta = _read_metadata(meta_text, path) if meta_text is not None else None
+    if probes is None and meta is not None and meta.probes:
+        probes = meta.probe_names()
     layout, roles, wide_cols = _detect(header, layout)
     num = _Num(decimal_comma=(delim != ","))
     counter = ReadCounter(str(path))
+    for line, why in unsplit:
+        counter.reject("malformed row", f"row {line} ({why})")
     tcols = _time_cols(roles, header, path)
     speed_col = _one(roles, "speed", path, required=False)
     if speed_col is None and speed_rpm is None:
@@ -367,6 +443,7 @@ def read_csv(path, *, layout: str = "auto", probes=None, speed_rpm: float | None
     ncols = len(header)
     cand = []  # (t, probe, A, phi, speed, quality, where)
     last_speed = None
+    phase_seen: dict = {}  # phase column header -> [values read, negative values]
 
     def speed_of(cells, where):
         nonlocal last_speed
@@ -398,6 +475,9 @@ def read_csv(path, *, layout: str = "auto", probes=None, speed_rpm: float | None
         return t
 
     def fix_phase(col, v):
+        seen = phase_seen.setdefault(col.header, [0, 0])
+        seen[0] += 1
+        seen[1] += v < 0
         v *= col.scale
         if col.offset_lead:
             v = (-v) % 360.0
@@ -407,6 +487,7 @@ def read_csv(path, *, layout: str = "auto", probes=None, speed_rpm: float | None
         pcol = _one(roles, "probe", path)
         acol = _one(roles, "amplitude", path)
         phcol = _one(roles, "phase", path)
+        _assumed(acol, path), _assumed(phcol, path)
         qcol = _one(roles, "quality", path, required=False)
         for line, cells in rows:
             where = f"row {line}"
@@ -452,6 +533,8 @@ def read_csv(path, *, layout: str = "auto", probes=None, speed_rpm: float | None
                     raise DataError(f"{path}: probe {p!r} has an {other} column ({d[other].header!r}) "
                                     f"but no {role} column")
         gq = _one(roles, "quality", path, required=False, what="status")
+        for d in per.values():
+            _assumed(d["amplitude"], path), _assumed(d["phase"], path)
         for line, cells in rows:
             where = f"row {line}"
             t = row_time(cells, where)
@@ -477,11 +560,19 @@ def read_csv(path, *, layout: str = "auto", probes=None, speed_rpm: float | None
                 qtxt = _cell(cells, d["quality"]) if "quality" in d else ""
                 q = _quality(qtxt) if qtxt.strip() else gqual
                 cand.append((t, p, a * d["amplitude"].scale, fix_phase(d["phase"], ph), sp, q, where))
+    for head, (n_read, n_neg) in phase_seen.items():
+        if n_read >= 3 and n_neg == n_read:
+            warnings.warn(f"{path}: every value of phase column {head!r} is negative ({n_read} values): phase lead "
+                          "or signed phase (-180..180)? spiralwatch reads phase lag 0..360; say 'lead' in the "
+                          "header, or convert", UnitWarning, stacklevel=2)
     cand = _maybe_reverse(cand)
     validator = SampleValidator(counter, probes)
     good = [c[:6] for c in cand if validator.check(*c)]
-    names = list(dict.fromkeys(probes if probes is not None else [c[1] for c in good]))
-    md = Metadata(machine="", probes=tuple(ProbeInfo(n) for n in names), source=f"csv:{path.name}")
+    if meta is not None:
+        md = meta
+    else:
+        names = list(dict.fromkeys(probes if probes is not None else [c[1] for c in good]))
+        md = Metadata(machine="", probes=tuple(ProbeInfo(n) for n in names), source=f"csv:{path.name}")
     return Recording(samples=samples_frame(good), events=(), metadata=md, truth=None, report=counter.report())
 
 
@@ -507,7 +598,12 @@ def _maybe_reverse(cand):
 
 
 def _iso_ms(t: float) -> str:
-    dt = datetime.fromtimestamp(round(t * 1000.0) / 1000.0, timezone.utc)
+    """ISO 8601 UTC to the millisecond; "" where datetime cannot hold ``t`` (the t_s
+    column still holds the exact seconds)."""
+    try:
+        dt = datetime.fromtimestamp(round(t * 1000.0) / 1000.0, timezone.utc)
+    except (OverflowError, ValueError, OSError):
+        return ""
     return dt.strftime("%Y-%m-%dT%H:%M:%S.") + f"{dt.microsecond // 1000:03d}Z"
 
 
@@ -526,9 +622,12 @@ def write_csv(path, recording_or_samples, *, layout: str = "long") -> int:
     """
     rec = recording_or_samples
     order = []
+    meta_line = None
     if isinstance(rec, Recording):
         if rec.metadata is not None:
             order = list(rec.metadata.probe_names())
+            meta_line = METADATA_PREFIX + json.dumps(_metadata_dict(rec.metadata), allow_nan=False,
+                                                     separators=(",", ":"))
         rows = _sample_tuples(rec.samples)
     else:
         rows = _sample_tuples(rec)
@@ -537,6 +636,8 @@ def write_csv(path, recording_or_samples, *, layout: str = "long") -> int:
     path = Path(path)
     with atomic_path(path) as tmp, open(tmp, "w", newline="", encoding="utf-8") as f:
         w = csv.writer(f, lineterminator="\n")
+        if meta_line is not None:
+            f.write(meta_line + "\n")
         if layout == "long":
             w.writerow(LONG_HEADER)
             for t, p, a, ph, sp, q in rows:
