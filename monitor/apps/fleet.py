@@ -25,7 +25,6 @@ import json
 import math
 import os
 import time
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -69,15 +68,10 @@ def load_machine_map(path) -> list[tuple[str, str]]:
     Patterns are tried in file order; the first match wins. A machine file path is taken
     relative to the map file.
     """
+    from model.tomlio import read_toml
+
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError as err:
-        raise FleetError(f"machine map {str(path)!r} does not exist") from err
-    except (OSError, UnicodeDecodeError) as err:
-        raise FleetError(f"machine map {str(path)!r} cannot be read: {err}") from err
-    except (tomllib.TOMLDecodeError, RecursionError) as err:
-        raise FleetError(f"machine map {str(path)!r} is not valid TOML: {err}") from err
+    data = read_toml(path, "machine map", FleetError)  # missing, huge, binary, nested: one error naming it
     unknown = sorted(set(data) - {"map"})
     if unknown:
         raise FleetError(f"machine map {str(path)!r}: unknown key(s) {', '.join(unknown)} (expected [[map]] tables)")

@@ -6,11 +6,11 @@ import dataclasses
 import math
 import os
 import re
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from monitor.apps.daemon.adapter import DEFAULT_TRACKER, TrackerAdapter
+from model.tomlio import read_toml
 from monitor.apps.daemon.errors import DaemonConfigError
 from monitor.io.records import ProbeInfo
 from spiralwatch_errors import SpiralwatchError
@@ -529,14 +529,7 @@ def parse_config(data: dict, *, base: Path | str = ".", source: str = "<config>"
 def load_config(path) -> DaemonConfig:
     """Read and check DAEMON.toml (docs/daemon.md)."""
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise DaemonConfigError(f"{path}: no such configuration file") from None
-    except OSError as err:
-        raise DaemonConfigError(f"cannot read {path}: {err.strerror or err}") from err
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
-        raise DaemonConfigError(f"{path}: not valid TOML: {err}") from err
+    data = read_toml(path, "daemon configuration", DaemonConfigError)  # missing, huge, binary, nested: one error
     return parse_config(data, base=path.resolve().parent, source=str(path))
 
 
