@@ -31,6 +31,7 @@ RECORDINGS = ROOT / "recordings"
 CASES = {
     "displacement": ("displacement_backward.mcap", "compressor_seal"),
     "paper": ("paper_test_3600rpm.mcap", "tg450"),
+    "survey": ("speed_survey.mcap", "tg450"),  # speed changes: Bode plots
 }
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 STIFFER = """name = "stiffer DE bearing"
@@ -158,6 +159,17 @@ def test_report_is_self_contained(built, case):
     assert all("src" not in s for s in p.scripts), "inline scripts only"
     assert not re.search(r"url\(\s*['\"]?(https?:)?//", text), "no external url() in CSS"
     assert "@import" not in text
+
+
+def test_bode_plots_only_with_speed_changes(built):
+    # one Bode plot per probe when the speed changes (the speed survey), none at constant speed
+    doc, path = _get(built, "survey")
+    text = path.read_text()
+    n_probes = len({s for s in re.findall(r'alt="Bode plot ([^"]+)"', text)})
+    assert n_probes >= 2 and text.count('alt="Bode plot ') == n_probes
+    assert "critical speeds dashed" in text  # the model's 1x critical speeds are marked
+    _, paper = _get(built, "paper")
+    assert 'alt="Bode plot ' not in paper.read_text()
 
 
 def test_displacement_findings_and_whatifs(built):

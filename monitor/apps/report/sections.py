@@ -11,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
+from spiralwatch_errors import SpiralwatchError
+
 from monitor.apps.report import figures as rp
 from monitor.apps.report.markup import (
     CSS,
@@ -309,15 +311,26 @@ def _speed_changes(ctx) -> bool:
 
 
 def _sec_bode(ctx, figs: list) -> str:
-    """HOOK (issue 17): a Bode plot (amplitude and phase lag against speed) per probe
-    when the recording has speed changes. The figure function is written in
-    ``monitor/apps/report/runup.py`` by issue 17; until it exists this section is empty.
-    To embed it: ``_img(runup.<bode figure>(...), "Bode plot <probe>", caption, figs)`` per
-    probe here."""
+    """A Bode plot (1x amplitude and phase lag against speed) per probe when the recording
+    has speed changes, with the model's 1x critical speeds marked when a machine is given."""
     if not _speed_changes(ctx):
         return ""
-    return ""
-    return ""
+    from monitor.apps.report.runup import bode_figure, critical_speeds_rpm
+
+    crit, note = None, ""
+    if ctx.system is not None:
+        sp = ctx.speed[np.isfinite(ctx.speed)]
+        try:
+            crit = critical_speeds_rpm(ctx.system, (float(sp.min()), float(sp.max())))
+        except SpiralwatchError as err:
+            note = f" Critical speeds not marked: {err}."
+    out = []
+    for probe in ctx.probes:
+        out.append(_img(bode_figure(ctx.rec, probes=[probe], critical_speeds=crit, title=f"Bode plot {probe}"),
+                        f"Bode plot {probe}",
+                        f"1x amplitude (um pp) and phase lag (deg) of {probe} against speed"
+                        + (", the model's 1x critical speeds dashed" if crit else "") + "." + note, figs))
+    return "".join(out)
 
 
 def _sec_estimates(ctx) -> str:
