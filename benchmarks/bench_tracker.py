@@ -116,11 +116,15 @@ def spiral_samples(case):
     u = np.r_[1.0, rng.uniform(0.4, 1.0, n - 1)]
     b = case["snr"] * sig * u * np.exp(1j * rng.uniform(0, 2 * math.pi, n))
     c = c0 - b
+    gaps = case.get("gaps") or []  # [start, length] in s after T0: no sample of any probe
+    t_end += sum(g[1] for g in gaps)  # the gap time is added: the same data after the onset
     if case["independent_times"]:
         times = [T0 + _times(rng, t_end, case["dt_s"], case["jitter"]) for _ in range(n)]
     else:
         tt = T0 + _times(rng, t_end, case["dt_s"], case["jitter"])
         times = [tt] * n
+    for a, L in gaps:
+        times = [t[(t < T0 + a) | (t >= T0 + a + L)] for t in times]
     rows = []
     for j in range(n):
         t = times[j]
@@ -403,6 +407,303 @@ def throughput(seconds=8 * 3600.0, probes=4, dt=1.0):
     return {"vectors": len(samples), "cpu_s": cpu, "per_s": len(samples) / cpu, "probes": probes, "dt_s": dt}
 
 
+# =========================================================================== issue 12: imperfect plant data
+
+
+def build_gap_matrix(seed: int = 20261217, replicates: int = REPLICATES) -> list:
+    """Spiral cases with dropouts (issue 12): the combinations of the matrix (2 directions
+    x 5 growths x 4 sizes) x ``replicates``, logged at 1 s or 10 s (alternating per
+    replicate stratum), 1 to 8 probes, periods log-uniform 20 min to 5 h, and 1 to 3
+    dropouts of all probes, each 0.05 to 0.7 turn long. In half of the cases the first
+    dropout starts within 0.15 turn after the onset, before any tracker can have a period
+    estimate; the others are at uniform times from the start to 0.3 turn before the end.
+    The gap time is added to the run, so every case has 1.25 turns of data after its onset."""
+    rng = np.random.default_rng(seed)
+    combos = [(d, g, s) for d in DIRECTIONS for g in GROWTHS for s in SNRS]
+    cases = []
+    for r in range(replicates):
+        n = len(combos)
+        u_per = (rng.permutation(n) + rng.random(n)) / n
+        probes = (rng.permutation(n) % 8) + 1
+        dts = np.where(rng.permutation(n) % 2 == 0, 1.0, 10.0)
+        for i, (d, g, s) in enumerate(combos):
+            P = float(np.exp(np.log(1200.0) + u_per[i] * np.log(18000.0 / 1200.0)))
+            pre = float(rng.uniform(0.25, 1.0))
+            early = bool(rng.random() < 0.5)
+            k = int(rng.integers(1, 4))
+            gaps = []
+            t_run = (pre + 1.25) * P
+            for m in range(k):
+                L = float(rng.uniform(0.05, 0.7)) * P
+                if m == 0 and early:
+                    a = pre * P + float(rng.uniform(0.0, 0.15)) * P
+                else:
+                    a = float(rng.uniform(0.0, max(t_run - 0.3 * P, 1.0)))
+                gaps.append([round(a, 1), round(L, 1)])
+            gaps.sort()
+            merged = []  # shift later gaps so that gaps do not overlap (each keeps its length)
+            for a, L in gaps:
+                if merged and a < merged[-1][0] + merged[-1][1] + 60.0:
+                    a = merged[-1][0] + merged[-1][1] + 60.0
+                merged.append([a, L])
+            cases.append({
+                "id": len(cases), "direction": d, "growth_per_turn": float(g), "snr": float(s), "period_s": round(P, 1),
+                "dt_s": float(dts[i]), "n_probes": int(probes[i]), "jitter": round(float(rng.uniform(0.2, 0.5)), 3),
+                "independent_times": bool(rng.random() < 0.5), "sigma_um": round(float(rng.uniform(0.3, 1.0)), 3),
+                "pre_turns": round(pre, 3), "post_turns": 1.25, "seed": int(rng.integers(2**31)),
+                "gaps": merged, "early_gap": early,
+            })
+    return cases
+
+
+def _gap_of(t, gaps, P, ts):
+    """The gap (index) that time t lies in or within a quarter period after, else None."""
+    for i, (a, L) in enumerate(gaps):
+        if T0 + a <= t <= T0 + a + L + 0.25 * P:
+            return i
+    return None
+
+
+def run_gap_case(case):
+    samples, tr = spiral_samples(case)
+    trk = SpiralTracker(TrackerConfig())
+    P, ts = case["period_s"], tr["ts"]
+    nan_conf = 0
+    c0 = time.process_time()
+    for s in samples:
+        e = trk.update(s)
+        if e is not None and e.state == "spiral confirmed" and not math.isfinite(e.period_s):
+            nan_conf += 1
+    cpu = time.process_time() - c0
+    al = trk.alarms
+    conf = [a for a in al if a.kind == "confirmed" and a.t >= ts]
+    first = conf[0] if conf else None
+    ends = [a for a in al if a.kind == "ended" and first is not None and a.t > first.t]
+    gap_ends = [a for a in ends if _gap_of(a.t, case["gaps"], P, ts) is not None]
+    susp_early = [a for a in al if a.kind in ("suspected", "confirmed") and a.t < ts]
+    out = {"id": case["id"], "snr": case["snr"], "dt_s": case["dt_s"], "n_probes": case["n_probes"],
+           "early_gap": case["early_gap"], "vectors": len(samples), "cpu_s": cpu,
+           "confirmed": first is not None, "delay_turns": (first.t - ts) / P if first is not None else math.inf,
+           "direction_ok": None, "false_ends": len(ends), "false_ends_gap": len(gap_ends),
+           "alarms_before_onset": len(susp_early), "nan_confirmed": nan_conf,
+           "gap_alarms": sum(1 for a in al if a.kind == "gap")}
+    if first is not None:
+        out["direction_ok"] = first.estimate.direction == ("forward" if case["direction"] > 0 else "backward")
+    return out
+
+
+def _resonance(W, Wn, zeta):
+    """Unbalance response of one mode, r^2 / (1 - r^2 + 2 i zeta r), r = W / Wn: the phase
+    lag -arg grows through the resonance (THEORY.md section 7)."""
+    r = W / Wn
+    return r * r / (1.0 - r * r + 2j * zeta * r)
+
+
+def runup_streams() -> list:
+    """Speed changes through a resonance at 1, 5 and 20 rpm/min (issue 12): a run-up 3000 ->
+    3600 rpm and a coast-down 3600 -> 3000 rpm through a mode at 3300 rpm (damping 0.05),
+    each with an hour steady before and after, and a drift inside one speed segment
+    (3600 -> 3630 -> 3600 rpm, four times, within the 1 % tolerance) next to a sharp mode at
+    3615 rpm (damping 0.01). Logged at 1 s (the 1 rpm/min run-up and coast-down at 5 s:
+    10 h each), 2 or 3 probes, vector noise 0.3 to 0.6 um, speed scatter 1.5 rpm."""
+    out = []
+    for i, rate in enumerate((1.0, 5.0, 20.0)):
+        for kind in ("run-up", "coast-down", "drift in segment"):
+            out.append({"name": f"{kind} {rate:g} rpm/min", "kind": kind, "rate": rate, "seed": 100 + 10 * i + len(out),
+                        "dt": 5.0 if (rate == 1.0 and kind != "drift in segment") else 1.0,
+                        "probes": 2 + (len(out) % 2)})
+    return out
+
+
+def runup_samples(spec):
+    rng = np.random.default_rng(spec["seed"])
+    rate = spec["rate"] / 60.0  # rpm/s
+    n = spec["probes"]
+    if spec["kind"] == "drift in segment":
+        leg = 30.0 / rate
+        D = 8 * leg + 7200.0
+        Wn, zeta = 3615.0, 0.01
+
+        def speed(t):
+            ph = np.clip(t - 3600.0, 0.0, 8 * leg) / leg  # 0..8 legs, up and down
+            tri = np.where(np.floor(ph) % 2 == 0, ph % 1.0, 1.0 - ph % 1.0)
+            return 3600.0 + 30.0 * np.where(ph >= 8, 0.0, tri)
+    else:
+        ramp = 600.0 / rate
+        D = ramp + 7200.0
+        Wn, zeta = 3300.0, 0.05
+        a, b = (3000.0, 3600.0) if spec["kind"] == "run-up" else (3600.0, 3000.0)
+
+        def speed(t):
+            return a + (b - a) * np.clip((t - 3600.0) / ramp, 0.0, 1.0)
+    t = _times(rng, D, spec["dt"], 0.3)
+    W = speed(t)
+    sig = rng.uniform(0.3, 0.6, n)
+    U = rng.uniform(15, 40, n) * np.exp(1j * rng.uniform(0, 2 * math.pi, n))
+    run = rng.uniform(2, 8, n) * np.exp(1j * rng.uniform(0, 2 * math.pi, n))
+    H = _resonance(W, Wn, zeta)
+    Wm = W + 1.5 * rng.standard_normal(t.size)  # measured speed, with its scatter
+    samples = []
+    for k in range(t.size):
+        for j in range(n):
+            z = run[j] + U[j] * H[k] + sig[j] / math.sqrt(2) * complex(rng.standard_normal(), rng.standard_normal())
+            samples.append(Sample.from_phasor(T0 + float(t[k]), f"P{j}", z, float(Wm[k])))
+    return samples
+
+
+def run_runup(spec):
+    samples = runup_samples(spec)
+    trk = SpiralTracker(TrackerConfig())
+    c0 = time.process_time()
+    for s in samples:
+        trk.update(s)
+    cpu = time.process_time() - c0
+    kinds = {}
+    for a in trk.alarms:
+        kinds[a.kind] = kinds.get(a.kind, 0) + 1
+    rot = [a for a in trk.alarms if a.kind in ("suspected", "confirmed")]
+    return {"name": spec["name"], "vectors": len(samples), "cpu_s": cpu, "alarms": kinds,
+            "rotation_alarms": len(rot), "examples": [a.reason for a in rot[:2]]}
+
+
+def quiet_samples(hours=24.0, probes=8, dt=1.0, seed=5):
+    """A quiet machine: noise 0.3 to 0.6 um, a daily swing of 3 um along a line per probe,
+    0.2 % outliers, at ``dt`` (s) for ``hours``."""
+    rng = np.random.default_rng(seed)
+    t = T0 + np.arange(0.0, hours * 3600.0, dt)
+    base = rng.uniform(20, 80, probes) * np.exp(1j * rng.uniform(0, 2 * math.pi, probes))
+    dirs = np.exp(1j * rng.uniform(0, 2 * math.pi, probes))
+    sig = rng.uniform(0.3, 0.6, probes)
+    u = 3.0 * np.sin(2 * math.pi * (t - T0) / DAY)
+    Z = base[None, :] + dirs[None, :] * u[:, None]
+    Z = Z + sig / math.sqrt(2) * (rng.standard_normal(Z.shape) + 1j * rng.standard_normal(Z.shape))
+    out = rng.random(Z.shape) < 0.002
+    Z[out] += 30.0 * np.exp(1j * rng.uniform(0, 2 * math.pi, out.sum()))
+    return [Sample.from_phasor(t[k], f"P{j}", Z[k, j], SPEED) for k in range(t.size) for j in range(probes)]
+
+
+def checkpoint_study(hours=24.0, probes=8, after_h=1.0):
+    """Checkpoint of an 8-probe tracker after ``hours`` at 1 Hz: JSON size, encode time
+    (to_dict + json.dumps, median of 15), and whether a tracker restored from it gives the
+    same alarms and estimates over the next ``after_h`` hours as the uninterrupted one."""
+    samples = quiet_samples(hours + after_h, probes)
+    k = int(hours * 3600) * probes
+    trk = SpiralTracker(TrackerConfig())
+    c0 = time.process_time()
+    for s in samples[:k]:
+        trk.update(s)
+    cpu = time.process_time() - c0
+    times = []
+    for _ in range(15):
+        w0 = time.perf_counter()
+        text = json.dumps(trk.to_dict(), separators=(",", ":"))
+        times.append(time.perf_counter() - w0)
+    restored = SpiralTracker.from_dict(json.loads(text))
+    n_al = len(trk.alarms)
+    same = True
+    for s in samples[k:]:
+        e1, e2 = trk.update(s), restored.update(s)
+        if (e1 is None) != (e2 is None) or (e1 is not None and json.dumps(e1.to_dict()) != json.dumps(e2.to_dict())):
+            same = False
+            break
+    a1 = [a.to_dict() for a in trk.alarms[n_al:]]
+    a2 = [a.to_dict() for a in restored.alarms[len(restored.alarms) - len(a1):]] if a1 else []
+    same = same and json.dumps(a1) == json.dumps(a2)
+    return {"bytes": len(text.encode()), "encode_ms": 1e3 * float(np.median(times)), "restore_same": bool(same),
+            "vectors": k, "cpu_s": cpu, "alarms": n_al}
+
+
+def _task(job):
+    kind, arg = job
+    return kind, {"gap": run_gap_case, "stream": run_stream, "runup": run_runup,
+                  "checkpoint": lambda a: checkpoint_study(**a), "throughput": lambda a: throughput(**a)}[kind](arg)
+
+
+def issue12(opts):
+    """The benchmark set of issue 12, printed as one table."""
+    cases = build_gap_matrix()
+    if opts.cases is not None:
+        cases = cases[:: max(len(cases) // opts.cases, 1)][: opts.cases]
+    streams = no_spiral_streams(opts.days_scale)
+    jobs = ([("checkpoint", {"hours": opts.checkpoint_hours})] + [("runup", r) for r in runup_streams()]
+            + [("stream", s) for s in streams]
+            + [("gap", c) for c in sorted(cases, key=lambda c: -c["period_s"] / c["dt_s"] * c["n_probes"])])
+    wall = time.perf_counter()
+    if opts.workers > 1:
+        from multiprocessing import get_context
+
+        with get_context("fork").Pool(opts.workers) as pool:
+            res = pool.map(_task, jobs, chunksize=1)
+    else:
+        res = [_task(j) for j in jobs]
+    best = throughput()
+    wall = time.perf_counter() - wall
+    gap = sorted([r for k, r in res if k == "gap"], key=lambda r: r["id"])
+    st = [r for k, r in res if k == "stream"]
+    ru = [r for k, r in res if k == "runup"]
+    ck = next(r for k, r in res if k == "checkpoint")
+    conf = [r for r in gap if r["confirmed"]]
+    dir_acc = float(np.mean([r["direction_ok"] for r in conf])) if conf else math.nan
+    big = [r for r in gap if r["snr"] >= 5]
+    delays = [r["delay_turns"] for r in big]
+    missed = [r["id"] for r in big if not r["confirmed"]]
+    quiet_alarms = sum(s["alarms"].get("suspected", 0) + s["alarms"].get("confirmed", 0) for s in st)
+    runup_alarms = sum(r["rotation_alarms"] for r in ru)
+    vec = sum(r["vectors"] for r in gap + st + ru)
+    cpu = sum(r["cpu_s"] for r in gap + st + ru)
+    mixed = vec / cpu if cpu > 0 else math.nan
+    rows = [
+        ("direction correct (confirmed)", f"{100 * dir_acc:.1f} %", ">= 99 %", dir_acc >= 0.99),
+        ("delay median, |b| >= 5 sigma, gap time counted", f"{_pct(delays, 50):.3f} turn", "<= 0.2", _pct(delays, 50) <= 0.2),
+        ("delay p95", f"{_pct(delays, 95):.3f} turn", "<= 0.5", _pct(delays, 95) <= 0.5),
+        ("missed strong spirals (|b| >= 5 sigma)", f"{len(missed)} of {len(big)}", "0", not missed),
+        ("false ends during gaps (all false ends)", f"{sum(r['false_ends_gap'] for r in gap)} "
+         f"({sum(r['false_ends'] for r in gap)})", "0", sum(r["false_ends_gap"] for r in gap) == 0),
+        ("'confirmed' with NaN estimates (updates)", f"{sum(r['nan_confirmed'] for r in gap)}", "0",
+         sum(r["nan_confirmed"] for r in gap) == 0),
+        (f"alarms on quiet days ({sum(s['days'] for s in st):.0f} d) + before onsets",
+         f"{quiet_alarms} + {sum(r['alarms_before_onset'] for r in gap)}", "0",
+         quiet_alarms + sum(r["alarms_before_onset"] for r in gap) == 0),
+        ("rotation alarms in run-ups/coast-downs/drifts", f"{runup_alarms}", "0", runup_alarms == 0),
+        ("throughput, mixed set (best case)", f"{mixed:.0f} ({best['per_s']:.0f}) vectors/s", ">= 20,000", mixed >= 20000),
+        (f"checkpoint, 8 probes after {opts.checkpoint_hours:g} h at 1 Hz", f"{ck['bytes'] / 1024:.1f} kB, "
+         f"{ck['encode_ms']:.2f} ms", "<= 64 kB, 5 ms", ck["bytes"] <= 65536 and ck["encode_ms"] <= 5.0),
+        ("restore equals uninterrupted", str(ck["restore_same"]), "True", ck["restore_same"]),
+    ]
+    out = {"wall_s": wall, "cases": len(gap), "confirmed": len(conf), "direction_accuracy": dir_acc,
+           "delay_median_turns": _pct(delays, 50), "delay_p95_turns": _pct(delays, 95), "missed_strong": missed,
+           "false_ends": sum(r["false_ends"] for r in gap), "false_ends_gap": sum(r["false_ends_gap"] for r in gap),
+           "quiet_alarms": quiet_alarms, "runup_alarms": runup_alarms, "mixed_vectors_per_s": mixed,
+           "best_vectors_per_s": best["per_s"], "checkpoint": ck, "streams": st, "runups": ru, "per_case": gap,
+           "targets": {name: {"value": v, "pass": bool(p)} for name, v, _, p in rows}}
+    if opts.save:
+        Path(opts.save).write_text(json.dumps(out, default=float))
+    if opts.json:
+        print(json.dumps(out, default=float))
+        return 0 if all(p for *_, p in rows) else 1
+    print(f"issue 12: {len(gap)} spiral cases with dropouts ({len(conf)} confirmed), {len(st)} quiet streams, "
+          f"{len(ru)} speed changes; wall {wall:.0f} s")
+    w = max(len(r[0]) for r in rows)
+    print(f"{'metric':<{w}}  {'result':<28} {'target':<15} ")
+    for name, v, target, p in rows:
+        print(f"{name:<{w}}  {v:<28} {target:<15} {'PASS' if p else 'FAIL'}")
+    for sub, sel in (("1 s", lambda r: r["dt_s"] == 1.0), ("10 s", lambda r: r["dt_s"] == 10.0),
+                     ("gap within 0.15 turn of the onset", lambda r: r["early_gap"])):
+        rr = [r for r in big if sel(r)]
+        print(f"  {sub}: {len(rr)} strong cases, delay median {_pct([r['delay_turns'] for r in rr], 50):.3f}, "
+              f"p95 {_pct([r['delay_turns'] for r in rr], 95):.3f} turn, missed {sum(not r['confirmed'] for r in rr)}, "
+              f"{sum(r['vectors'] for r in rr) / max(sum(r['cpu_s'] for r in rr), 1e-9):.0f} vectors/s")
+    for r in ru:
+        print(f"  {r['name']}: {r['vectors']} vectors, alarms {r['alarms']}, {r['vectors'] / max(r['cpu_s'], 1e-9):.0f}"
+              f" vectors/s {r['examples'][:1]}")
+    for s in st:
+        print(f"  quiet '{s['name']}': {s['days']:.1f} d, alarms {s['alarms']}, "
+              f"{s['vectors'] / max(s['cpu_s'], 1e-9):.0f} vectors/s")
+    print(f"  missed: {missed}; slowest: " + ", ".join(
+        f"#{r['id']} {r['delay_turns']:.2f}" for r in sorted(big, key=lambda r: -r["delay_turns"])[:5]))
+    return 0 if all(p for *_, p in rows) else 1
+
+
 # =========================================================================== main
 
 
@@ -425,7 +726,12 @@ def main(argv=None):
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--list", action="store_true", help="print the case matrix and exit")
     ap.add_argument("--save", type=str, default=None, help="also write the JSON result to this file")
+    ap.add_argument("--suite", choices=("issue12", "issue5"), default="issue12",
+                    help="issue12: dropouts, quiet days, run-ups, checkpoint (default); issue5: the clean matrix")
+    ap.add_argument("--checkpoint-hours", type=float, default=24.0, help="hours at 1 Hz before the checkpoint")
     opts = ap.parse_args(argv)
+    if opts.suite == "issue12" and not opts.list:
+        return issue12(opts)
     cases = build_matrix()
     if opts.list:
         for c in cases:

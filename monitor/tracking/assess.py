@@ -1,0 +1,292 @@
+"""Stages: what the tracker reports (test statistics, states, forecast, the estimate).
+
+After each refit the evidence (likelihood-ratio z, rotating chi2, the angle turned while
+there were data, the speed's change) goes to the state machine
+(:class:`~monitor.tracking.states.StateMachine`), whose transitions become alarms. The
+estimate is built from the filter; while a rotation is suspected or confirmed and the
+filter has restarted (no rotation in it yet), it holds the last rotating estimate, so a
+confirmed spiral never carries NaN estimates.
+"""
+
+from __future__ import annotations
+
+import cmath
+import math
+from dataclasses import replace
+
+import numpy as np
+from scipy.stats import norm as _norm
+
+from .ekf import _complex_cov
+from .quality import speed_moves
+from .results import Forecast, SpiralEstimate, _fi, _num, _ro
+from .states import CONFIRMED, STEADY, Evidence
+
+
+class AssessMixin:
+    """Statistics, the state machine's evidence, forecast and the estimate."""
+
+    def _stats(self):
+        """Test statistics: z (likelihood ratio, last refit), rotating chi2, observed turned angle, n probes."""
+        x = self._ekf.x
+        if self._frozen:
+            return 0.0, 0.0, 0.0, 0
+        lam = complex(x[-2], x[-1])
+        chi, k = 0.0, 0
+        for j in range(self._ekf.n):
+            if not self._in_ekf[j]:
+                continue
+            r, vr = self._rotating(j)
+            if vr > 0 and math.isfinite(vr):
+                chi += abs(r) ** 2 / vr
+                k += 1
+        on = self._reg["onset"]
+        # the angle turned while there were data: a rotation is seen, never inferred across a dropout
+        turned = abs(lam.imag) * max(self._t_x - on - self._gap_time(on, self._t_x), 0.0)
+        return self._reg["z_lr"], chi, turned, k
+
+    def _rotating(self, j):
+        """r_j = v_j / lambda and its complex variance (delta method)."""
+        x, P = self._ekf.x, self._ekf.P
+        m = x.size
+        lam = complex(x[-2], x[-1])
+        if lam == 0:
+            return 0j, math.inf
+        i = 4 * j + 2
+        v = complex(x[i], x[i + 1])
+        g_v, g_l = 1 / lam, -v / lam**2
+        cvv = _complex_cov(P, i, i)
+        cll = _complex_cov(P, m - 2, m - 2)
+        cvl = _complex_cov(P, i, m - 2)
+        var = (abs(g_v) ** 2 * cvv.real + abs(g_l) ** 2 * cll.real + 2 * (g_v * cvl * g_l.conjugate()).real)
+        return v / lam, var
+
+    def _detect(self):
+        """Hand the evidence of the last refit to the state machine; raise its alarms."""
+        reg = self._reg
+        t = self._t_x
+        z_w, chi, turned, k = self._stats()
+        om = self._ekf.x[-1]
+        moved = 0.0
+        if reg["moving"] and not self._frozen:
+            change, se = self._win.speed_change(self._win.index(reg["onset"]))
+            if speed_moves(change, se, self.config.speed_steady_rpm):
+                moved = change
+        ev = Evidence(t=t, z=z_w, chi=chi, k=k, omega=om, omega_std=math.sqrt(max(self._ekf.P[-1, -1], 0.0)),
+                      turned=turned, moving=reg["moving"], adequate=reg["adequate"], prev_sign=reg.get("prev_sign", 0),
+                      noise_ready=self._noise_ready(), age_s=t - reg["t_start"],
+                      data_s=t - max(reg["t_start"], self._last_gap_end()), speed_moved_rpm=moved)
+        was = self._sm.state
+        out, forecast = self._sm.step(ev)
+        if forecast:
+            self._update_forecast()
+        if self._sm.state == STEADY:
+            self._forecast = None
+            self._held = None
+        for kind, what in out:
+            if not kind:
+                self._touch()
+                continue
+            if kind in ("suspected", "confirmed"):
+                what = self._reason(what, z_w, turned)
+            self._alarm(t, kind, self._probe_names(), what)
+        if was == CONFIRMED or self._sm.state == CONFIRMED:
+            self._check_limit()
+        if self._sm.state != STEADY and not self._frozen:
+            self._touch()
+            est = self.estimate  # the rotation to hold if the filter restarts
+            if math.isfinite(est.period_s) and math.isfinite(est.omega_std):
+                self._held = est
+
+    def _check_limit(self):
+        cfg = self.config
+        f = self._forecast
+        if self._sm.state != CONFIRMED or f is None or self._reg["limit_alarm"]:
+            return
+        t = self._t_x
+        if f["t_s"] is not None and f["t_s"] - t <= cfg.limit_warning_s:
+            self._reg["limit_alarm"] = True
+            self._alarm(t, "limit", (f["probe"],), f"{f['probe']} forecast to reach {f['limit']:.0f} um pp in "
+                                                   f"{max(f['t_s'] - t, 0.0) / 3600:.1f} h "
+                                                   f"(90 % interval {self._fmt_h(f['t_lo_s'], t)} to "
+                                                   f"{self._fmt_h(f['t_hi_s'], t)} h)")
+
+    @staticmethod
+    def _fmt_h(x, t):
+        return "inf" if x is None else f"{max(x - t, 0.0) / 3600:.1f}"
+
+    def _probe_names(self):
+        return tuple(self._probes[j] for j in range(len(self._probes)) if self._in_ekf[j])
+
+    def _reason(self, what, z_w, turned):
+        x = self._ekf.x
+        om, al = x[-1], x[-2]
+        per = 2 * math.pi / abs(om) if om else math.inf
+        return (f"{what}: {'forward' if om > 0 else 'backward'}, period {per / 60:.1f} min, growth per turn "
+                f"{math.exp(min(2 * math.pi * al / abs(om), 700)) if om else float('nan'):.2f}, "
+                f"likelihood-ratio z {z_w:.1f}, "
+                f"turned {turned / (2 * math.pi):.2f} turn")
+
+    # ------------------------------------------------------------------ forecast
+
+    def _update_forecast(self):
+        cfg = self.config
+        self._forecast = None
+        if cfg.amplitude_limit_um_pp is None or self._frozen:
+            return
+        x, P = self._ekf.x, self._ekf.P
+        if x[-2] <= 0:
+            return
+        rng = np.random.default_rng([cfg.seed, self._nbins])
+        D = cfg.forecast_draws
+        try:
+            Lc = np.linalg.cholesky(P + np.eye(P.shape[0]) * 1e-18)
+        except np.linalg.LinAlgError:
+            w, V = np.linalg.eigh(P)
+            Lc = V * np.sqrt(np.clip(w, 0, None))
+        X = x[None, :] + rng.standard_normal((D, x.size)) @ Lc.T
+        X[0] = x  # draw 0 is the point estimate
+        lam = X[:, -2] + 1j * X[:, -1]
+        L = cfg.amplitude_limit_um_pp / 2  # 0-peak limit of |z|
+        H = cfg.forecast_horizon_s
+        best_t = np.full(D, np.inf)
+        best_probe = np.full(D, -1)
+        for j in range(self._ekf.n):
+            if not self._in_ekf[j]:
+                continue
+            i = 4 * j
+            p = X[:, i] + 1j * X[:, i + 1]
+            v = X[:, i + 2] + 1j * X[:, i + 3]
+            r = v / lam
+            c = p - r
+            al = lam.real
+            # earliest time the envelope |c| + |r| e^(alpha tau) can reach L; the crossing lies within a turn after it
+            with np.errstate(divide="ignore", invalid="ignore"):
+                te = np.where(abs(c) >= L, 0.0, np.log(np.maximum(L - abs(c), 1e-300) / abs(r)) / al)
+            te = np.where((al > 0) & np.isfinite(te), np.maximum(te, 0.0), np.inf)
+            per = 2 * math.pi / np.maximum(np.abs(lam.imag), 1e-12)
+            s = np.linspace(0.0, 1.0, 65)[None, :]
+            ok = np.isfinite(te) & (te <= H)
+            tt = np.where(ok[:, None], te[:, None] + s * np.minimum(per, H)[:, None], 0.0)
+            zz = c[:, None] + r[:, None] * np.exp(lam[:, None] * tt)
+            hit = (np.abs(zz) >= L) & ok[:, None]
+            first = np.where(hit.any(1), tt[np.arange(D), hit.argmax(1)], np.inf)
+            if abs(p[0]) >= L:
+                first[0] = 0.0
+            better = first < best_t
+            best_t = np.where(better, first, best_t)
+            best_probe = np.where(better, j, best_probe)
+        t = self._t_x
+        if not np.isfinite(best_t[0]) and not np.isfinite(best_t).any():
+            return
+        srt = np.sort(best_t)  # inf (never within the horizon) sorts last; quantiles by rank
+        q = [float(srt[min(int(round(f * (D - 1))), D - 1)]) for f in (0.05, 0.5, 0.95)]
+        j0 = int(best_probe[0]) if best_probe[0] >= 0 else int(np.bincount(best_probe[best_probe >= 0]).argmax())
+        self._forecast = {"limit": float(cfg.amplitude_limit_um_pp), "probe": self._probes[j0], "t_s": _num(t + float(q[1])),
+                          "t_lo_s": _num(t + float(q[0])), "t_hi_s": _num(t + float(q[2])),
+                          "p": float(np.mean(np.isfinite(best_t))), "t_from": t, "horizon": H}
+
+    # ------------------------------------------------------------------ estimate and alarms
+
+    def _known_period(self):
+        """The period the tracker knows (s): the last confirmed one, else the regime's
+        fitted one, else None."""
+        if self._sm.confirmed_period:
+            return self._sm.confirmed_period
+        reg = self._reg
+        if reg is not None and reg["moving"] and reg["lam"] is not None and reg["lam"][1] != 0:
+            return 2 * math.pi / abs(reg["lam"][1])
+        return None
+
+    def _build_estimate(self):
+        if self._ekf is None or self._seg is None:
+            return None
+        cfg = self.config
+        x, P = self._ekf.x, self._ekf.P
+        n = self._ekf.n
+        m = x.size
+        lam = complex(x[-2], x[-1])
+        frozen = self._frozen
+        names = tuple(self._probes[:n])
+        pos = np.array([complex(x[4 * j], x[4 * j + 1]) for j in range(n)])
+        noise = np.array(self._snap_noise[:n] + [math.sqrt(self._sigma2(j)) for j in range(len(self._snap_noise), n)])
+        onset = self._reg["onset"] if self._reg is not None else self._t_x
+        gap_s = float(self._gap[1]) if self._gap is not None else 0.0
+        if (frozen or lam == 0) and self._held is not None and self._sm.state != STEADY:
+            # suspected or confirmed, but the filter restarted (a dropout longer than the
+            # longest period, a step, a new regime): the rotation holds at its last estimate
+            h = self._held
+            return replace(h, t=self._t_x, state=self._sm.state, direction=self._sm.direction, probes=names,
+                           position_um=_ro(pos), noise_um=_ro(noise), segment=self._seg["id"],
+                           speed_rpm=self._seg["speed_rpm"], n_samples=self._snap["samples"],
+                           n_outliers=self._snap["outliers"], n_rejected=self._snap["rejected"], gap_s=gap_s)
+        if frozen or lam == 0:
+            nan_c = np.full(n, complex(math.nan, math.nan))
+            cstd = np.array([math.sqrt(max(P[4 * j, 4 * j] + P[4 * j + 1, 4 * j + 1], 0.0)) for j in range(n)])
+            return SpiralEstimate(
+                t=self._t_x, state=self._sm.state, direction=self._sm.direction, direction_probability=math.nan,
+                omega_rad_s=math.nan, omega_std=math.inf,
+                period_s=math.nan, period_interval_s=(math.nan, math.nan), alpha_per_s=math.nan, alpha_std=math.inf,
+                growth_per_turn=math.nan, growth="none", probes=names, position_um=_ro(pos), centre_um=_ro(pos),
+                centre_std_um=_ro(cstd), rotating_um=_ro(np.zeros(n, complex)),
+                rotating_std_um=_ro(np.full(n, math.inf)), b_um=_ro(nan_c), b_std_um=_ro(np.full(n, math.inf)),
+                t0=onset, turned_rad=0.0, z_omega=0.0, rotating_chi2=0.0, misfit_ratio=self._reg["misfit"],
+                noise_um=_ro(noise), segment=self._seg["id"], speed_rpm=self._seg["speed_rpm"],
+                n_samples=self._snap["samples"], n_outliers=self._snap["outliers"],
+                n_rejected=self._snap["rejected"], forecast=None, gap_s=gap_s)
+        sd_w = math.sqrt(max(P[m - 1, m - 1], 0.0))
+        sd_a = math.sqrt(max(P[m - 2, m - 2], 0.0))
+        om, al = lam.imag, lam.real
+        per = 2 * math.pi / abs(om) if om else math.inf
+        lo_w, hi_w = abs(om) - 1.96 * sd_w, abs(om) + 1.96 * sd_w
+        per_iv = (2 * math.pi / hi_w if hi_w > 0 else math.inf, 2 * math.pi / lo_w if lo_w > 0 else math.inf)
+        gpt = math.exp(min(2 * math.pi * al / abs(om), 700.0)) if om else math.nan
+        kg = self._thr_cache.get("kg")
+        if kg is None:
+            kg = self._thr_cache["kg"] = float(_norm.isf((1 - cfg.growth_confidence) / 2))
+        # growth: a sign only once the interval of alpha excludes zero, and never from an alpha
+        # held at its search bound (its covariance there says nothing)
+        at_bound = al - kg * sd_a <= -cfg.alpha_max or al + kg * sd_a >= cfg.alpha_grow_max
+        if self._sm.state == STEADY:
+            growth = "none"
+        elif at_bound:
+            growth = "unknown"
+        elif al - kg * sd_a > 0:
+            growth = "growing"
+        elif al + kg * sd_a < 0:
+            growth = "decaying"
+        elif om and abs(al) + kg * sd_a < math.log(1 + cfg.limit_circle_tol) * abs(om) / (2 * math.pi):
+            growth = "limit circle"
+        else:
+            growth = "unknown"
+        # complex covariance of u = (p_1, v_1, ..., lambda) from the real P, then the delta method
+        C = (P[0::2, 0::2] + P[1::2, 1::2]) + 1j * (P[1::2, 0::2] - P[0::2, 1::2])
+        ip, iv, il = np.arange(n) * 2, np.arange(n) * 2 + 1, 2 * n
+        v = x[2 : 4 * n : 4] + 1j * x[3 : 4 * n : 4]
+        rot = v / lam
+        g_v, g_l = 1 / lam, -v / lam**2
+        cvv, cvl, cll = C[iv, iv].real, C[iv, il], C[il, il].real
+        vr = abs(g_v) ** 2 * cvv + np.abs(g_l) ** 2 * cll + 2 * (g_v * cvl * g_l.conj()).real
+        # c = p - r: var = var p + var r - 2 Re cov(p, r), cov(p, r) = conj(g_v) C_pv + conj(g_l) C_pl
+        cpr = C[ip, iv] * np.conj(g_v) + C[ip, il] * g_l.conj()
+        vc = C[ip, ip].real + vr - 2 * cpr.real
+        rstd = np.sqrt(np.maximum(vr, 0.0))
+        cen = pos - rot
+        cstd = np.sqrt(np.maximum(vc, 0.0))
+        shift = cmath.exp(-lam * (self._t_x - onset)) if abs(lam * (self._t_x - onset)) < 700 else 0j
+        z_w, chi, turned, _ = self._stats()
+        fc = None
+        f = self._forecast
+        if f is not None and self._sm.state == CONFIRMED:
+            fc = Forecast(limit_um_pp=f["limit"], probe=f["probe"], t_s=_fi(f["t_s"]), t_lo_s=_fi(f["t_lo_s"]),
+                          t_hi_s=_fi(f["t_hi_s"]), p_within_horizon=f["p"], t_from=f["t_from"], horizon_s=f["horizon"])
+        est = SpiralEstimate(
+            t=self._t_x, state=self._sm.state, direction=self._sm.direction,
+            direction_probability=0.5 * math.erfc(-z_w / math.sqrt(2.0)), omega_rad_s=om, omega_std=sd_w, period_s=per,
+            period_interval_s=per_iv, alpha_per_s=al, alpha_std=sd_a, growth_per_turn=gpt, growth=growth,
+            probes=names, position_um=_ro(pos), centre_um=_ro(cen), centre_std_um=_ro(cstd), rotating_um=_ro(rot),
+            rotating_std_um=_ro(rstd), b_um=_ro(rot * shift), b_std_um=_ro(rstd * abs(shift)), t0=onset,
+            turned_rad=turned, z_omega=z_w, rotating_chi2=chi, misfit_ratio=self._reg["misfit"], noise_um=_ro(noise),
+            segment=self._seg["id"], speed_rpm=self._seg["speed_rpm"], n_samples=self._snap["samples"],
+            n_outliers=self._snap["outliers"], n_rejected=self._snap["rejected"], forecast=fc, gap_s=gap_s)
+        return est

@@ -1,0 +1,95 @@
+"""Stage: the departure detector (change detection on the filter's innovations).
+
+The filter's whitened innovations e_j (per bin and probe; unit variance per real
+component) have zero mean while the model holds. A departure (a spiral starting from a
+steady vector, a step, the end of a spiral) gives them a mean. The detector keeps, for
+each probe and each time scale m = 4, 8, ..., 1024 bins, an exponentially weighted sum
+
+    S_m,j <- beta_m S_m,j + e_j,   V_m,j <- beta_m^2 V_m,j + 1,   beta_m = 1 - 1 / m
+
+(a probe without a value in a bin only decays). Without a change |S|^2 / V is chi2 with
+2 dof per probe, so T_m = sum_j |S_m,j|^2 / V_m,j is tested against the chi2 quantile
+with 2 k dof (k probes with data) at ``p`` per look. The scale with the largest ratio
+T_m / threshold dates the change, about m bins back. The state is bounded (9 scales x
+probes), unlike a sliding window of innovations.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.stats import chi2 as _chi2
+
+from .packing import pack, unpack
+
+SCALES = (4, 8, 16, 32, 64, 128, 256, 512, 1024)
+_BETA = np.array([1.0 - 1.0 / m for m in SCALES])
+
+
+class ChangeDetector:
+    """Bank of exponentially weighted innovation means (see the module docstring)."""
+
+    def __init__(self, p: float, n_probes: int = 0):
+        self.p = float(p)
+        self._thr = {}
+        self.reset(n_probes)
+
+    def reset(self, n_probes: int | None = None):
+        n = self.S.shape[1] if n_probes is None else n_probes
+        self.S = np.zeros((len(SCALES), n), complex)
+        self.V = np.zeros((len(SCALES), n))
+        self.rows = 0  # bins since the reset
+
+    def add_probe(self):
+        self.S = np.hstack([self.S, np.zeros((len(SCALES), 1), complex)])
+        self.V = np.hstack([self.V, np.zeros((len(SCALES), 1))])
+
+    def forget_probe(self, j: int):
+        """Probe j restarts (a step, a lost probe): its sums are cleared."""
+        self.S[:, j] = 0.0
+        self.V[:, j] = 0.0
+
+    def threshold(self, k: int) -> float:
+        v = self._thr.get(k)
+        if v is None:
+            v = self._thr[k] = float(_chi2.isf(self.p, 2 * k))
+        return v
+
+    def push(self, e: dict):
+        """One bin's whitened innovations {probe: complex}."""
+        self.S *= _BETA[:, None]
+        self.V *= (_BETA * _BETA)[:, None]
+        for j, v in e.items():
+            self.S[:, j] += v
+            self.V[:, j] += 1.0
+        self.rows += 1
+
+    def test(self):
+        """(departed, bins back): the scale with the largest significant ratio, or (False, None).
+
+        Looks only once 5 bins have been seen since the reset, and only at scales not
+        longer than twice that (a longer one holds the same values as the shorter)."""
+        if self.rows < 5:
+            return False, None
+        best, back = 1.0, None
+        ok = self.V > 1e-12
+        with np.errstate(divide="ignore", invalid="ignore"):
+            T = np.where(ok, (self.S.real ** 2 + self.S.imag ** 2) / np.where(ok, self.V, 1.0), 0.0).sum(1)
+        k = ok.sum(1)
+        for i, m in enumerate(SCALES):
+            if m > 2 * self.rows:
+                break
+            if k[i]:
+                r = T[i] / self.threshold(int(k[i]))
+                if r > best:
+                    best, back = r, min(m, self.rows)
+        return back is not None, back
+
+    # ---- checkpoint
+    def to_dict(self) -> dict:
+        return {"p": self.p, "S": pack(self.S, "c16"), "V": pack(self.V), "rows": self.rows}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ChangeDetector":
+        cd = cls(d["p"])
+        cd.S, cd.V, cd.rows = unpack(d["S"]), unpack(d["V"]), int(d["rows"])
+        return cd

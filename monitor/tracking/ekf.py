@@ -1,0 +1,180 @@
+"""The extended Kalman filter of the spiral model (filterpy), in its kinematic state form.
+
+    p_j' = v_j,  v_j' = lambda v_j,  lambda' = 0          (p_j = z_j, v_j = lambda r_j)
+    x = [Re p_1, Im p_1, Re v_1, Im v_1, ..., alpha, omega]  (4 n + 2 real states)
+
+Over a step dt the transition is exact: p <- p + phi(lambda, dt) v, v <- exp(lambda dt) v.
+The measurement of a probe's bin mean at t_b + delta is z_j = p_j + phi(lambda, delta) v_j.
+"""
+
+from __future__ import annotations
+
+import cmath
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+
+from .packing import pack, unpack
+
+__all__ = ["SpiralEKF", "transition", "transition_jacobian", "residual"]
+
+# =========================================================================== filter mathematics
+
+
+def _phi1(lam, tau):
+    """Scalar phi(lambda, tau) = (e^(lambda tau) - 1) / lambda (pure Python, hot path)."""
+    x = lam * tau
+    if abs(x) < 1e-4:
+        return tau * (1 + x * (0.5 + x * (1 / 6 + x / 24)))
+    return (cmath.exp(x) - 1) / lam
+
+
+def _dphi1(lam, tau):
+    """Scalar d phi / d lambda = tau^2 (x e^x - e^x + 1) / x^2, x = lambda tau."""
+    x = lam * tau
+    if abs(x) < 0.02:
+        return tau * tau * (0.5 + x * (1 / 3 + x * (1 / 8 + x * (1 / 30 + x * (1 / 144 + x / 840)))))
+    return tau * tau * (cmath.exp(x) * (x - 1) + 1) / (x * x)
+
+
+def _cm(w):
+    """2 x 2 real matrix of multiplication by the complex number w."""
+    return np.array([[w.real, -w.imag], [w.imag, w.real]])
+
+
+def transition(x, dt, n):
+    """f(x): the exact state transition over dt (p <- p + phi v, v <- e^(lambda dt) v)."""
+    lam = complex(x[-2], x[-1])
+    E = cmath.exp(lam * dt)
+    F1 = _phi1(lam, dt)
+    s = x[: 4 * n].reshape(n, 4)
+    p = s[:, 0] + 1j * s[:, 1]
+    v = s[:, 2] + 1j * s[:, 3]
+    p = p + F1 * v  # p(t + dt) = p + phi(lambda, dt) v
+    v = E * v  # v(t + dt) = exp(lambda dt) v
+    out = np.empty_like(x)
+    out[: 4 * n] = np.column_stack([p.real, p.imag, v.real, v.imag]).ravel()
+    out[-2:] = x[-2:]
+    return out
+
+
+def transition_jacobian(x, dt, n):
+    """F = df/dx at x (real (4n+2) x (4n+2))."""
+    lam = complex(x[-2], x[-1])
+    E = cmath.exp(lam * dt)
+    F1 = _phi1(lam, dt)
+    F2 = _dphi1(lam, dt)  # d phi / d lambda
+    m = 4 * n + 2
+    F = np.eye(m)
+    A1, A2 = _cm(F1), _cm(E)
+    s = x[: 4 * n].reshape(n, 4)
+    v = s[:, 2] + 1j * s[:, 3]
+    dp = v * F2  # d p(t+dt) / d lambda
+    dv = v * dt * E  # d v(t+dt) / d lambda
+    for j in range(n):
+        k = 4 * j
+        F[k : k + 2, k + 2 : k + 4] = A1
+        F[k + 2 : k + 4, k + 2 : k + 4] = A2
+        F[k : k + 2, m - 2] = dp[j].real, dp[j].imag  # d/d alpha
+        F[k : k + 2, m - 1] = -dp[j].imag, dp[j].real  # d/d omega = i d/d alpha
+        F[k + 2 : k + 4, m - 2] = dv[j].real, dv[j].imag
+        F[k + 2 : k + 4, m - 1] = -dv[j].imag, dv[j].real
+    return F
+
+
+def residual(z, h):
+    """Innovation z - h(x). The state and measurements are Cartesian (Re, Im) phasor
+    components, so no phase wrap arises; this is the one place it would be handled."""
+    return z - h
+
+
+def _real_cov(C):
+    """Real covariance of (Re u_1, Im u_1, ...) for a proper complex vector u with
+    E[du du^H] = C (and E[du du^T] = 0)."""
+    m = C.shape[0]
+    R = np.empty((2 * m, 2 * m))
+    R[0::2, 0::2] = C.real / 2
+    R[1::2, 1::2] = C.real / 2
+    R[0::2, 1::2] = -C.imag / 2
+    R[1::2, 0::2] = C.imag / 2
+    return R
+
+
+def _complex_cov(P, ia, ib):
+    """E[du_a conj(du_b)] of two complex state components whose real parts sit at ia, ib."""
+    return complex(P[ia, ib] + P[ia + 1, ib + 1], P[ia + 1, ib] - P[ia, ib + 1])
+
+
+def _psd(P):
+    """Symmetric positive semi-definite part of P (eigenvalues clipped at 0): a covariance
+    assembled from a fit with an ill-conditioned Fisher matrix may lose a little of it."""
+    P = 0.5 * (P + P.T)
+    d = np.diag(P)
+    if np.all(d >= 0):
+        try:
+            np.linalg.cholesky(P + np.eye(P.shape[0]) * (1e-12 * max(d.max(), 1e-300)))
+            return P
+        except np.linalg.LinAlgError:
+            pass
+    w, V = np.linalg.eigh(P)
+    return (V * np.clip(w, 0.0, None)) @ V.T
+
+
+class SpiralEKF(ExtendedKalmanFilter):
+    """filterpy EKF with the exact spiral transition (:func:`transition`) as f(x)."""
+
+    def __init__(self, n_probes: int):
+        super().__init__(dim_x=4 * n_probes + 2, dim_z=2 * n_probes)
+        self.n = n_probes
+        self.dt = 0.0
+
+    def predict_x(self, u=0):
+        self.x = transition(self.x, self.dt, self.n)  # x = f(x, dt)
+
+    def step(self, dt, Q):
+        """Predict over dt: F at the prior x, then x = f(x), P = F P F^T + Q (filterpy)."""
+        self.F = transition_jacobian(self.x, dt, self.n)
+        self.dt = dt
+        self.Q = Q
+        self.predict()
+
+
+def _hx(x, probes, deltas):
+    """h(x): bin means z_j at t_b + delta_j, z_j = p_j + phi(lambda, delta_j) v_j."""
+    lam = complex(x[-2], x[-1])
+    out = np.empty(2 * len(probes))
+    for i, (j, dl) in enumerate(zip(probes, deltas)):
+        k = 4 * j
+        p = complex(x[k], x[k + 1])
+        v = complex(x[k + 2], x[k + 3])
+        z = p + _phi1(lam, dl) * v if dl else p
+        out[2 * i], out[2 * i + 1] = z.real, z.imag
+    return out
+
+
+def _H(x, probes, deltas):
+    """H = dh/dx."""
+    lam = complex(x[-2], x[-1])
+    m = x.size
+    H = np.zeros((2 * len(probes), m))
+    for i, (j, dl) in enumerate(zip(probes, deltas)):
+        k = 4 * j
+        H[2 * i, k] = H[2 * i + 1, k + 1] = 1.0
+        if dl:
+            f = _phi1(lam, dl)
+            H[2 * i : 2 * i + 2, k + 2 : k + 4] = _cm(f)
+            d = complex(x[k + 2], x[k + 3]) * _dphi1(lam, dl)
+            H[2 * i : 2 * i + 2, m - 2] = d.real, d.imag
+            H[2 * i : 2 * i + 2, m - 1] = -d.imag, d.real
+    return H
+
+
+def ekf_to_dict(ekf: SpiralEKF) -> dict:
+    """x and P of the filter, exact (the rest of filterpy's attributes is per step)."""
+    return {"n": ekf.n, "x": pack(ekf.x), "P": pack(ekf.P)}
+
+
+def ekf_from_dict(d: dict) -> SpiralEKF:
+    ekf = SpiralEKF(d["n"])
+    ekf.x, ekf.P = unpack(d["x"]), unpack(d["P"])
+    return ekf

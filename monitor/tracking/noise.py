@@ -1,0 +1,145 @@
+"""Stage: the noise of each probe, estimated robustly and without a model.
+
+For three consecutive samples of a probe the residual of linear interpolation,
+e = z_k - (a z_{k-1} + (1 - a) z_{k+1}), a = h2 / (h1 + h2), has variance
+sigma^2 (1 + a^2 + (1 - a)^2) for complex white noise of variance sigma^2 and is blind to
+a constant or a linear drift. |e|^2 / (1 + a^2 + (1 - a)^2) is then exponential with mean
+sigma^2, so sigma^2 = median / ln 2 (the median ignores outliers and steps: up to about
+15 % of bad samples, each spoiling three values).
+
+Every valid sample feeds the estimate, whether or not the filter's gate accepts it: the
+estimate does not depend on the filter being right, so it cannot lock (a too small noise
+would gate out the very samples that would correct it). It starts robustly: no value
+before ``n_start`` second differences (a median of at least 5), and while a probe has few
+values its estimate is shrunk towards the one pooled over all probes.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .packing import pack, unpack
+
+LN2 = math.log(2.0)
+
+
+class NoiseEstimator:
+    """Complex noise variance per probe, um^2 (E|w|^2 = sigma^2).
+
+    Parameters
+    ----------
+    max_span_s : float
+        Three samples further apart than this (s) give no value (a drift is no longer
+        linear over them).
+    ring : int
+        Values kept per probe (float32; the median of the last ``ring``).
+    n_start : int
+        Values needed before a probe (or the pool) has an estimate.
+    refresh : int
+        Once a probe has ``ring`` values, its median is recomputed every ``refresh`` values.
+    """
+
+    def __init__(self, max_span_s: float, ring: int = 128, n_start: int = 5, refresh: int = 16):
+        self.max_span_s = float(max_span_s)
+        self.ring = int(ring)
+        self.n_start = int(n_start)
+        self.refresh = int(refresh)
+        self.reset()
+
+    def reset(self):
+        self._vals = []  # per probe: float32 ring of values
+        self._pos = []  # next write position once full
+        self._n = []  # values seen in total
+        self._new = []  # values since the last median
+        self._s2 = []  # own estimate (None before n_start values)
+        self._last = []  # per probe: up to two (t, z)
+        self.pool = None  # estimate pooled over the probes (None before n_start values)
+
+    def add_probe(self) -> int:
+        self._vals.append(np.zeros(self.ring, np.float32))
+        self._pos.append(0)
+        self._n.append(0)
+        self._new.append(0)
+        self._s2.append(None)
+        self._last.append([])
+        return len(self._n) - 1
+
+    @property
+    def n_probes(self) -> int:
+        return len(self._n)
+
+    def count(self, j: int) -> int:
+        """Second differences seen for probe j."""
+        return self._n[j]
+
+    def update(self, j: int, t: float, z: complex):
+        """Feed one valid sample of probe j (s, um)."""
+        last = self._last[j]
+        if len(last) == 2:
+            (t0, z0), (t1, z1) = last
+            h1, h2 = t1 - t0, t - t1
+            if h1 > 0 and h2 > 0 and t - t0 <= self.max_span_s:
+                a = h2 / (h1 + h2)
+                e = z1 - (a * z0 + (1 - a) * z)
+                self._push(j, (e.real * e.real + e.imag * e.imag) / (1 + a * a + (1 - a) * (1 - a)))
+            last.pop(0)
+        last.append((t, z))
+
+    def _push(self, j, u):
+        n = self._n[j]
+        R = self.ring
+        vals = self._vals[j]
+        if n < R:
+            vals[n] = u
+        else:
+            vals[self._pos[j]] = u
+            self._pos[j] = (self._pos[j] + 1) % R
+        n += 1
+        self._n[j] = n
+        self._new[j] += 1
+        if n >= self.n_start and (n < R or self._new[j] >= self.refresh):
+            self._s2[j] = float(np.median(vals[: min(n, R)])) / LN2
+            self._new[j] = 0
+        if n < 32:
+            # the pool, while this probe is young: the median of all values of all probes
+            allv = np.concatenate([v[: min(k, R)] for v, k in zip(self._vals, self._n)])
+            if allv.size >= self.n_start:
+                self.pool = float(np.median(allv)) / LN2
+
+    def sigma2(self, j: int):
+        """Estimate for probe j, um^2, or None before there is one. A probe with fewer than
+        32 values of its own is shrunk towards the pool: (n s2 + 16 pool) / (n + 16)."""
+        s2 = self._s2[j]
+        pool = self.pool
+        n = self._n[j]
+        if pool is not None and n < 32:
+            return pool if s2 is None else (n * s2 + 16 * pool) / (n + 16)
+        return s2
+
+    def ready(self, j: int) -> bool:
+        """True once probe j has an estimate (its own or the pool's)."""
+        return self._s2[j] is not None or self.pool is not None
+
+    def forget_last(self, j: int):
+        """Break the chain of probe j (its next samples start new triples): after a step."""
+        self._last[j] = []
+
+    # ---- checkpoint
+    def to_dict(self) -> dict:
+        R = self.ring
+        return {"ring": R, "n_start": self.n_start, "refresh": self.refresh, "max_span_s": self.max_span_s,
+                "vals": pack(np.stack(self._vals) if self._vals else np.zeros((0, R)), "f4"),
+                "pos": list(self._pos), "n": list(self._n), "new": list(self._new), "s2": list(self._s2),
+                "last": [[[t, z.real, z.imag] for (t, z) in last] for last in self._last], "pool": self.pool}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "NoiseEstimator":
+        ne = cls(d["max_span_s"], ring=d["ring"], n_start=d["n_start"], refresh=d["refresh"])
+        vals = unpack(d["vals"])
+        ne._vals = [vals[j].copy() for j in range(vals.shape[0])]
+        ne._pos, ne._n, ne._new, ne._s2 = list(d["pos"]), list(d["n"]), list(d["new"]), list(d["s2"])
+        ne._last = [[(t, complex(re, im)) for (t, re, im) in last] for last in d["last"]]
+        ne.pool = d["pool"]
+        return ne

@@ -1,0 +1,160 @@
+"""Stage: the detection state machine (steady, rotation suspected, spiral confirmed).
+
+It is evaluated after each refit, on the :class:`Evidence` the fit gives, and returns
+the alarms of its transitions. Its rules (docs/tracker.md, "Detection states"):
+
+* ``rotation suspected``: z >= k_s and sum_j |r_j|^2 / var(r_j) >= chi2_(2n)(p_s), with
+  at least 1/16 turn *observed* (dropouts do not count) and a period <= 2 x max_period,
+  the noise known, and the speed steady over the stretch (a vector that turns because
+  the speed changes, through a resonance, is not a hot spot);
+* ``spiral confirmed``: the same with k_c and p_c, at least ``min_turn_confirm`` turn
+  observed, slow misfit <= ``max_misfit``, the same direction at the previous refit, a
+  period compatible with the configured range;
+* ``cleared``: a suspicion whose z falls below 0.75 k_s, or whose speed moved;
+* ``ended``: a confirmed spiral whose regime has seen a quarter of the last confirmed
+  period without rotation (or has no motion left), counting only data after the last
+  dropout: a gap never ends a spiral.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from scipy.stats import chi2 as _chi2
+
+STATES = ("steady", "rotation suspected", "spiral confirmed")
+STEADY, SUSPECTED, CONFIRMED = STATES
+
+
+@dataclass(frozen=True)
+class Evidence:
+    """What the last refit says, for the state machine.
+
+    z : likelihood-ratio z of omega != 0; chi : rotating chi2 over k probes; omega,
+    omega_std : rad/s; turned : observed angle since the onset, rad (gap time excluded);
+    moving : the regime moves; adequate : slow misfit <= max_misfit; prev_sign : sign of
+    omega at the previous refit; noise_ready : the noise is known; age_s : time since the
+    regime started; data_s : time with data since the regime start or the last dropout,
+    whichever is later; speed_moved_rpm : change of the speed over the stretch tested
+    (0 when steady).
+    """
+
+    t: float
+    z: float
+    chi: float
+    k: int
+    omega: float
+    omega_std: float
+    turned: float
+    moving: bool
+    adequate: bool
+    prev_sign: int
+    noise_ready: bool
+    age_s: float
+    data_s: float
+    speed_moved_rpm: float = 0.0
+
+
+class StateMachine:
+    """Detection states, direction and the period that sets the end's hysteresis."""
+
+    def __init__(self, config):
+        self.cfg = config
+        self._thr = {}
+        self.reset()
+
+    def reset(self):
+        self.state = STEADY
+        self.direction = "none"
+        self.suspect_dir = 0
+        self.confirmed_period = None
+
+    def _chi2(self, p, dof):
+        v = self._thr.get((p, dof))
+        if v is None:
+            v = self._thr[(p, dof)] = float(_chi2.isf(p, dof))
+        return v
+
+    @property
+    def thresholds(self):
+        v = self._thr.get("k")
+        if v is None:
+            v = self._thr["k"] = (self.cfg.k_suspect, self.cfg.k_confirm)
+        return v
+
+    def tests(self, ev: Evidence):
+        """(suspect, confirm) of the evidence (no state change)."""
+        cfg = self.cfg
+        k_s, k_c = self.thresholds
+        om = abs(ev.omega)
+        plausible = om >= math.pi / cfg.max_period_s and ev.turned >= math.pi * min(cfg.min_turn_confirm, 0.125)
+        ready = ev.noise_ready and ev.k > 0 and ev.moving and plausible and not ev.speed_moved_rpm
+        suspect = ready and ev.z >= k_s and ev.chi >= self._chi2(cfg.p_suspect, 2 * ev.k)
+        in_range = (om + 1.96 * ev.omega_std >= 2 * math.pi / cfg.max_period_s
+                    and om - 1.96 * ev.omega_std <= 2 * math.pi / cfg.min_period_s)
+        confirm = (suspect and ev.adequate and ev.z >= k_c and ev.chi >= self._chi2(cfg.p_confirm, 2 * ev.k)
+                   and ev.turned >= 2 * math.pi * cfg.min_turn_confirm and in_range)
+        return suspect, confirm, ready
+
+    def step(self, ev: Evidence):
+        """Apply the evidence. Returns (alarms, forecast): alarms a list of (kind, text),
+        forecast True when the forecast should be recomputed (a confirmed spiral goes on)."""
+        k_s = self.thresholds[0]
+        suspect, confirm, ready = self.tests(ev)
+        sgn = 1 if ev.omega > 0 else -1
+        consistent = ev.prev_sign == sgn
+        out, forecast = [], False
+        if self.state == STEADY and suspect:
+            self.state, self.suspect_dir = SUSPECTED, sgn
+            self.direction = _dir(sgn)
+            out.append(("suspected", "rotation suspected"))
+        if self.state == SUSPECTED:
+            if confirm and sgn == self.suspect_dir and consistent:
+                self.state = CONFIRMED
+                self.confirmed_period = 2 * math.pi / abs(ev.omega)
+                forecast = True
+                out.append(("confirmed", "spiral confirmed"))
+            elif suspect and sgn != self.suspect_dir:
+                self.suspect_dir = sgn  # direction changed: the suspicion starts over
+                self.direction = _dir(sgn)
+                out.append(("", ""))  # a change without an alarm
+            elif ev.speed_moved_rpm or not (ready and ev.z >= k_s * 0.75):
+                self.reset()
+                why = (f"the speed changed by {ev.speed_moved_rpm:.0f} rpm: the vector turns with the speed, "
+                       "not with a hot spot" if ev.speed_moved_rpm else
+                       f"rotation no longer significant (likelihood-ratio z = {ev.z:.1f})")
+                out.append(("cleared", why))
+        elif self.state == CONFIRMED:
+            cur = 1 if self.direction == "forward" else -1
+            if confirm and consistent and sgn != cur:
+                self.direction = _dir(sgn)
+                self.confirmed_period = 2 * math.pi / abs(ev.omega)
+                forecast = True
+                out.append(("confirmed", "spiral direction changed"))
+            elif suspect and sgn == cur:
+                if confirm:  # the hysteresis period only from a fit that would confirm
+                    self.confirmed_period = 2 * math.pi / abs(ev.omega)
+                forecast = True
+            elif not ev.speed_moved_rpm:
+                quarter = 0.25 * (self.confirmed_period or 0.0)
+                if (ev.age_s >= quarter or not ev.moving) and ev.data_s >= quarter:
+                    self.reset()
+                    out.append(("ended", f"spiral ended: the vector no longer turns (likelihood-ratio z = "
+                                         f"{ev.z:.1f}, {ev.data_s / 60:.0f} min of data without rotation)"))
+        return out, forecast
+
+    def to_dict(self) -> dict:
+        return {"state": self.state, "direction": self.direction, "suspect_dir": self.suspect_dir,
+                "confirmed_period": self.confirmed_period}
+
+    @classmethod
+    def from_dict(cls, config, d: dict) -> "StateMachine":
+        sm = cls(config)
+        sm.state, sm.direction = d["state"], d["direction"]
+        sm.suspect_dir, sm.confirmed_period = d["suspect_dir"], d["confirmed_period"]
+        return sm
+
+
+def _dir(sgn):
+    return "forward" if sgn > 0 else "backward"
