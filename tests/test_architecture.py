@@ -17,7 +17,6 @@ PARTS = ("io", "tracking", "diagnosis", "sinks", "apps", "cli")
 #: modules still above the size rule, with the issue that splits them; an entry may only
 #: shrink, and goes when its module is split (docs/architecture.md, "Size")
 KNOWN_LARGE = {
-    "monitor.tracking.tracker": (2263, "issue 12: the tracker as a pipeline of stages"),
     "monitor.diagnosis.diagnosis": (1369, "issue 16: diagnosis split by responsibility"),
     "monitor.apps.report.report": (1166, "issue 15: the report"),
     "monitor.apps.daemon.core": (948, "issue 13: the daemon"),

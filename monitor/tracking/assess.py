@@ -69,7 +69,9 @@ class AssessMixin:
         om = self._ekf.x[-1]
         moved = 0.0
         if reg["moving"] and not self._frozen:
-            change, se = self._win.speed_change(self._win.index(reg["onset"]))
+            # the stretch the rotation test looks at: from the onset, at least the last 16 bins
+            t_from = min(reg["onset"], self._win.t[-1] - 16 * self._bin_s)
+            change, se = self._win.speed_change(self._win.index(t_from))
             if speed_moves(change, se, self.config.speed_steady_rpm):
                 moved = change
         ev = Evidence(t=t, z=z_w, chi=chi, k=k, omega=om, omega_std=math.sqrt(max(self._ekf.P[-1, -1], 0.0)),
@@ -247,9 +249,10 @@ class AssessMixin:
         # growth: a sign only once the interval of alpha excludes zero, and never from an alpha
         # held at its search bound (its covariance there says nothing)
         at_bound = al - kg * sd_a <= -cfg.alpha_max or al + kg * sd_a >= cfg.alpha_grow_max
+        z_w, chi, turned, _ = self._stats()
         if self._sm.state == STEADY:
             growth = "none"
-        elif at_bound:
+        elif at_bound or turned < 2 * math.pi * cfg.min_turn_growth:
             growth = "unknown"
         elif al - kg * sd_a > 0:
             growth = "growing"
@@ -274,7 +277,6 @@ class AssessMixin:
         cen = pos - rot
         cstd = np.sqrt(np.maximum(vc, 0.0))
         shift = cmath.exp(-lam * (self._t_x - onset)) if abs(lam * (self._t_x - onset)) < 700 else 0j
-        z_w, chi, turned, _ = self._stats()
         fc = None
         f = self._forecast
         if f is not None and self._sm.state == CONFIRMED:

@@ -70,6 +70,10 @@ class TrackerConfig:
         spiral (a vector oscillating along a line leaves 100 %).
     growth_confidence : float
         Confidence of the growth classification.
+    min_turn_growth : float
+        Turns observed before the growth is classified ("unknown" before; THEORY.md
+        section 8: growth needs about 1/4 to 1/2 turn, and an early fit's interval of
+        alpha is too narrow because the onset it profiles is taken as known).
     limit_circle_tol : float
         |growth per turn - 1| below which a spiral is a limit circle.
     amplitude_limit_um_pp : float or None
@@ -116,6 +120,7 @@ class TrackerConfig:
     min_turn_confirm: float = 0.125
     max_misfit: float = 0.25
     growth_confidence: float = 0.99
+    min_turn_growth: float = 0.5
     limit_circle_tol: float = 0.1
     amplitude_limit_um_pp: float | None = None
     limit_warning_s: float = 8 * 3600.0
@@ -150,6 +155,7 @@ class TrackerConfig:
         need("confirm_false_per_year", self.confirm_false_per_year > 0, "> 0")
         need("min_turn_confirm", 0 <= self.min_turn_confirm <= 1, "in [0, 1]")
         need("max_misfit", self.max_misfit > 0, "> 0")
+        need("min_turn_growth", 0 <= self.min_turn_growth <= 2, "in [0, 2]")
         need("growth_confidence", 0.5 < self.growth_confidence < 1, "in (0.5, 1)")
         need("limit_circle_tol", self.limit_circle_tol > 0, "> 0")
         need("amplitude_limit_um_pp", self.amplitude_limit_um_pp is None or self.amplitude_limit_um_pp > 0,

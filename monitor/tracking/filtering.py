@@ -66,7 +66,7 @@ class FilterMixin:
         self._touch()
 
     def _gap_threshold(self):
-        """A dropout: no sample at all for longer than an eighth of the period (of the
+        """A dropout: no sample at all for longer than a sixteenth of the period (of the
         shortest period while none is estimated), at least 5 typical sample intervals and
         4 bins. It raises a ``gap`` alarm; the regime restarts only after a dropout longer
         than the longest configured period."""
@@ -74,7 +74,7 @@ class FilterMixin:
         per = self.config.min_period_s
         if reg is not None and reg["moving"] and reg["lam"] is not None and reg["lam"][1] != 0:
             per = min(max(per, 2 * math.pi / abs(reg["lam"][1])), self.config.max_period_s)
-        return max(per / 8, 5 * (self._dt_typ or 0.0), 4 * self._bin_s)
+        return max(per / 16, 5 * (self._dt_typ or 0.0), 4 * self._bin_s)
 
     def _dropout(self, t_prev, t):
         """No sample of any probe from t_prev to t. The filter is time-aware: it predicts

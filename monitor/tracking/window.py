@@ -164,7 +164,8 @@ class Window:
         range of the means of ``blocks`` blocks of equal sample counts, and the standard
         error of a block mean from the scatter of the row means. (0, inf) without speeds."""
         sp = [s for s in self.speed[k0:] if s[0] > 0]
-        if len(sp) < 2 * blocks:
+        blocks = min(blocks, len(sp) // 2)
+        if blocks < 2:
             return 0.0, float("inf")
         n = np.array([s[0] for s in sp], float)
         w = np.array([s[1] for s in sp])
