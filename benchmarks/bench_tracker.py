@@ -487,8 +487,12 @@ def run_gap_case(case):
            "direction_ok": None, "false_ends": len(ends), "false_ends_gap": len(gap_ends),
            "alarms_before_onset": len(susp_early), "nan_confirmed": nan_conf,
            "gap_alarms": sum(1 for a in al if a.kind == "gap")}
+    out["delay_data_turns"] = math.inf
     if first is not None:
         out["direction_ok"] = first.estimate.direction == ("forward" if case["direction"] > 0 else "backward")
+        # the same delay less the dropout time inside it: the time with data the tracker needed
+        ov = sum(max(0.0, min(T0 + a + L, first.t) - max(T0 + a, ts)) for a, L in case["gaps"])
+        out["delay_data_turns"] = (first.t - ts - ov) / P
     return out
 
 
@@ -647,6 +651,7 @@ def issue12(opts):
     big = [r for r in gap if r["snr"] >= 5]
     delays = [r["delay_turns"] for r in big]
     missed = [r["id"] for r in big if not r["confirmed"]]
+    net = [r["delay_data_turns"] for r in big]
     quiet_alarms = sum(s["alarms"].get("suspected", 0) + s["alarms"].get("confirmed", 0) for s in st)
     runup_alarms = sum(r["rotation_alarms"] for r in ru)
     vec = sum(r["vectors"] for r in gap + st + ru)
@@ -656,6 +661,8 @@ def issue12(opts):
         ("direction correct (confirmed)", f"{100 * dir_acc:.1f} %", ">= 99 %", dir_acc >= 0.99),
         ("delay median, |b| >= 5 sigma, gap time counted", f"{_pct(delays, 50):.3f} turn", "<= 0.2", _pct(delays, 50) <= 0.2),
         ("delay p95", f"{_pct(delays, 95):.3f} turn", "<= 0.5", _pct(delays, 95) <= 0.5),
+        ("delay less the dropout time in it, median (p95)", f"{_pct(net, 50):.3f} ({_pct(net, 95):.3f}) turn", "-",
+         True),
         ("missed strong spirals (|b| >= 5 sigma)", f"{len(missed)} of {len(big)}", "0", not missed),
         ("false ends during gaps (all false ends)", f"{sum(r['false_ends_gap'] for r in gap)} "
          f"({sum(r['false_ends'] for r in gap)})", "0", sum(r["false_ends_gap"] for r in gap) == 0),

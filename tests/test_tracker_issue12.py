@@ -119,22 +119,19 @@ def test_a_dropout_longer_than_the_longest_period_restarts_but_holds_the_state()
 
 
 def test_a_dropout_before_the_first_period_estimate_keeps_the_data_before_it():
-    """A dropout a few minutes after the onset (before any period is known) no longer
-    restarts the regime: the fit keeps the data before it and the detection is as fast as
-    without the dropout (the gap time counted)."""
+    """A dropout a few minutes after the onset (before any period is known) does not
+    restart the regime: the fit keeps the data before it (its onset lies before the
+    dropout). A rotation is not inferred across it: after a dropout that could hide 1/8
+    turn the rotation is seen again on a quarter turn of data, then confirmed."""
     P = 2400.0
-    kw = dict(period=P, snr=10.0, dt=10.0, n=2, pre=1200.0, turns=1.2, seed=4)
-    ref, _ = make(**kw)
-    gapped, tru = make(gaps=[(1200.0 + 0.04 * P, 0.15 * P)], **kw)
-    delays = []
-    for s in (ref, gapped):
-        tr, _ = run(s)
-        conf = [x for x in tr.alarms if x.kind == "confirmed"]
-        assert conf
-        delays.append((conf[0].t - tru["ts"]) / P)
-    assert delays[1] <= delays[0] + 0.15 + 0.05  # at most the dropout itself later
+    a, L = 1200.0 + 0.04 * P, 0.15 * P
+    gapped, tru = make(gaps=[(a, L)], period=P, snr=10.0, dt=10.0, n=2, pre=1200.0, turns=1.2, seed=4)
     tr, _ = run(gapped)
-    assert tr.counters["gaps"] == 1
+    conf = [x for x in tr.alarms if x.kind == "confirmed"]
+    assert conf and tr.counters["gaps"] == 1
+    assert conf[0].estimate.t0 < T0 + a  # the onset was fitted on the data before the dropout
+    delay = (conf[0].t - tru["ts"]) / P
+    assert 0.04 + 0.15 + 0.25 - 0.02 <= delay <= 0.04 + 0.15 + 0.25 + 0.15
 
 
 # --------------------------------------------------------------------------- noise and data quality
@@ -280,16 +277,17 @@ def test_probes_turning_opposite_ways_raise_a_data_quality_alarm():
 
 
 def test_checkpoint_of_a_steady_tracker_stays_small():
-    """8 probes at 1 Hz for 3 hours of a quiet machine: the checkpoint stays far below the
-    64 kB of issue 12 (the window's steady part is compacted), and a restored tracker gives
-    the same future."""
+    """8 probes at 1 Hz for 3 hours of a quiet machine drifting along a line: the checkpoint
+    stays below the 64 kB of issue 12 (the window is compacted while nothing rotates), and a
+    restored tracker gives the same future."""
     rng = np.random.default_rng(12)
     base = 40 * np.exp(1j * rng.uniform(0, 6.3, 8))
     tr = SpiralTracker()
 
     def feed(trs, t0, t1):
         for k in range(int(t0), int(t1)):
-            zs = base + 0.4 / math.sqrt(2) * (rng.standard_normal(8) + 1j * rng.standard_normal(8))
+            swing = 3.0 * math.sin(2 * math.pi * k / 86400.0) * np.exp(0.7j)  # the daily swing along a line
+            zs = base + swing + 0.4 / math.sqrt(2) * (rng.standard_normal(8) + 1j * rng.standard_normal(8))
             for j in range(8):
                 s = Sample.from_phasor(T0 + k, f"P{j}", zs[j], 3600.0)
                 out = [x.update(s) for x in trs]

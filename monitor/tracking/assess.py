@@ -40,9 +40,15 @@ class AssessMixin:
             if vr > 0 and math.isfinite(vr):
                 chi += abs(r) ** 2 / vr
                 k += 1
-        on = self._reg["onset"]
+        on, t = self._reg["onset"], self._t_x
+        om = abs(lam.imag)
         # the angle turned while there were data: a rotation is seen, never inferred across a dropout
-        turned = abs(lam.imag) * max(self._t_x - on - self._gap_time(on, self._t_x), 0.0)
+        turned = om * max(t - on - self._gap_time(on, t), 0.0)
+        # after a dropout that could hide 1/8 turn, the rotation must be seen again on twice the
+        # angle the tests ask for (a fit can turn inside the dropout: docs/tracker.md, "Dropouts")
+        big = [b for a, b in self._reg.get("gaps", []) if b > on and om * (b - max(a, on)) >= math.pi / 4]
+        if big:
+            turned = min(turned, 0.5 * om * (t - big[-1]))
         return self._reg["z_lr"], chi, turned, k
 
     def _rotating(self, j):
@@ -192,12 +198,13 @@ class AssessMixin:
 
     def _known_period(self):
         """The period the tracker knows (s): the last confirmed one, else the regime's
-        fitted one, else None."""
+        fitted one if plausible (at most twice the longest configured), else None."""
         if self._sm.confirmed_period:
             return self._sm.confirmed_period
         reg = self._reg
         if reg is not None and reg["moving"] and reg["lam"] is not None and reg["lam"][1] != 0:
-            return 2 * math.pi / abs(reg["lam"][1])
+            per = 2 * math.pi / abs(reg["lam"][1])
+            return per if per <= 2 * self.config.max_period_s else None
         return None
 
     def _build_estimate(self):

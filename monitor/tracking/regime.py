@@ -72,7 +72,10 @@ class RegimeMixin:
                 self._reg["onset"] = max(self._reg["onset"], self._win.t[0])
         if self._nbins % 16 == 0 and self._win.t:
             reg = self._reg
-            self._win.compact(self._win.t[-1], reg["onset"] if reg is not None and reg["moving"] else math.inf)
+            # rows after the onset keep their resolution while a rotation is measured; a vector
+            # that is steady or drifts along a line is compacted whole (but the newest rows)
+            rot = reg is not None and reg["moving"] and self._sm.state != STEADY
+            self._win.compact(self._win.t[-1], reg["onset"] if rot else math.inf)
 
     def _window_s(self):
         cfg = self.config
