@@ -75,8 +75,9 @@ class AssessMixin:
         om = self._ekf.x[-1]
         moved = 0.0
         if reg["moving"] and not self._frozen:
-            # the stretch the rotation test looks at: from the onset, at least the last 16 bins
-            t_from = min(reg["onset"], self._win.t[-1] - 16 * self._bin_s)
+            # the stretch the rotation test looks at: from the onset, at least the last 32 bins
+            # (a speed that turns round inside a short stretch moves little in it)
+            t_from = min(reg["onset"], self._win.t[-1] - 32 * self._bin_s)
             change, se = self._win.speed_change(self._win.index(t_from))
             if speed_moves(change, se, self.config.speed_steady_rpm):
                 moved = change

@@ -173,9 +173,11 @@ class Window:
         edges = np.searchsorted(cum, cum[-1] * np.arange(1, blocks) / blocks)
         parts = np.split(np.arange(len(sp)), edges)
         means = np.array([np.average(w[p], weights=n[p]) for p in parts if p.size])
-        # scatter of one sample about its row: from neighbouring row means (a slow ramp cancels)
-        d = np.diff(w)
-        s1 = float(np.sqrt(np.median(d * d) / 0.455 / np.mean(1.0 / n[1:] + 1.0 / n[:-1]))) if d.size else 0.0
+        # scatter of one sample about its row: from neighbouring row means of the newest rows,
+        # which are never merged (a slow ramp cancels; merged rows span long times)
+        ww, nn = w[-self.fine:], n[-self.fine:]
+        d = np.diff(ww)
+        s1 = float(np.sqrt(np.median(d * d) / 0.455 / np.mean(1.0 / nn[1:] + 1.0 / nn[:-1]))) if d.size else 0.0
         se = s1 / np.sqrt(max(cum[-1] / blocks, 1.0))
         return float(means.max() - means.min()), float(se)
 
