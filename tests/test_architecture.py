@@ -17,7 +17,6 @@ PARTS = ("io", "tracking", "diagnosis", "sinks", "apps", "cli")
 #: modules still above the size rule, with the issue that splits them; an entry may only
 #: shrink, and goes when its module is split (docs/architecture.md, "Size")
 KNOWN_LARGE = {
-    "monitor.tracking.tracker": (2263, "issue 12: the tracker as a pipeline of stages"),
 }
 MAX_LINES = 850  # "about 800" (issue 11): a module a newcomer reads in one sitting
 
