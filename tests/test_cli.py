@@ -53,7 +53,8 @@ def test_parse_speeds_range_and_list():
 @pytest.mark.parametrize(
     "text, needle",
     [("5:1:x", "'x'"), ("5:1:3", "STOP"), ("1:2", "START:STOP:COUNT"), ("100,-5", "-5"),
-     ("3600,abc", "'abc'"), ("1:5:1", "COUNT=1"), ("nan", "finite"), ("1,,2", "empty")],
+     ("3600,abc", "'abc'"), ("1:5:1", "COUNT=1"), ("nan", "finite"), ("1,,2", "empty"),
+     ("1e300", "must be <= 100000 rpm"), ("0:2e5:3", "200000")],
 )
 def test_parse_speeds_errors_name_the_value(text, needle):
     with pytest.raises(cli.argparse.ArgumentTypeError, match=None) as err:

@@ -145,10 +145,15 @@ def parse_speeds(text: str) -> np.ndarray:
     bad = values[values < 0]
     if bad.size:
         raise argparse.ArgumentTypeError(f"{text!r}: speed {bad[0]:g} rpm must be >= 0")
+    from monitor.io.validate import MAX_SPEED_RPM  # the bound every reader applies to measured speeds
+
+    bad = values[values > MAX_SPEED_RPM]
+    if bad.size:
+        raise argparse.ArgumentTypeError(f"{text!r}: speed {bad[0]:g} rpm must be <= {MAX_SPEED_RPM:g} rpm")
     return values
 
 
-def _float_type(what: str, *, gt: float | None = None, ge: float | None = None):
+def _float_type(what: str, *, gt: float | None = None, ge: float | None = None, le: float | None = None):
     """argparse type: a finite float with optional bounds; ``what`` names it in messages."""
     def conv(text: str) -> float:
         try:
@@ -161,6 +166,8 @@ def _float_type(what: str, *, gt: float | None = None, ge: float | None = None):
             raise argparse.ArgumentTypeError(f"{what} {text} must be > {gt:g}")
         if ge is not None and not v >= ge:
             raise argparse.ArgumentTypeError(f"{what} {text} must be >= {ge:g}")
+        if le is not None and not v <= le:
+            raise argparse.ArgumentTypeError(f"{what} {text} must be <= {le:g}")
         return v
 
     return conv

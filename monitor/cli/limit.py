@@ -21,6 +21,7 @@ from monitor.cli import (RPM, CliError, MECHANISM_LABELS, PROG, Progress, _float
                          add_hotspots_option, add_json_option, add_machine_argument, add_plot_option, add_q_option,
                          add_speeds_option, command, emit_json, warn)
 from monitor.cli import model_cmd  # declares the "model" group
+from monitor.io.validate import MAX_SPEED_RPM
 
 SCHEMA = "spiralwatch.model.limit/1"
 
@@ -57,7 +58,7 @@ def _args(p):
     p.add_argument("--h", type=_float_type("heat ratio", ge=0), required=True, metavar="H0",
                    help="small-amplitude heat ratio h0 shared by the hot spots (held at every speed, or given at "
                    "--h-speed)")
-    p.add_argument("--h-speed", type=_float_type("--h-speed", gt=0), metavar="RPM",
+    p.add_argument("--h-speed", type=_float_type("--h-speed", gt=0, le=MAX_SPEED_RPM), metavar="RPM",
                    help="h0 is the heat ratio at this speed and p is held, so h0 scales as W^(k+1) "
                    "(default: h0 held at every speed, as model eig)")
     p.add_argument("--saturation-um-pp", type=_float_type("--saturation-um-pp", gt=0), required=True, metavar="S",

@@ -16,6 +16,7 @@ from monitor.cli import (RPM, CliError, Progress, _float_type, _g, _int_type, _m
                          add_compare_option, add_hotspots_option, add_json_option, add_machine_argument,
                          add_plot_option, add_q_option, add_speeds_option, command, emit_json, group, warn,
                          MECHANISM_LABELS, PROG)
+from monitor.io.validate import MAX_SPEED_RPM
 from spiralwatch_errors import SpiralwatchError
 
 
@@ -626,7 +627,7 @@ def _eig_args(p):
                    help="dimensionless heat ratio h >= 0 shared by the hot spots; held at every speed "
                    "(p = h q / W^(k+1) changes with speed) unless --h-at is given; h = 0 gives exactly "
                    "-q + iW (default 1.0)")
-    p.add_argument("--h-at", dest="h_at", type=_float_type("--h-at speed (rpm)", gt=0), default=None,
+    p.add_argument("--h-at", dest="h_at", type=_float_type("--h-at speed (rpm)", gt=0, le=MAX_SPEED_RPM), default=None,
                    metavar="RPM", help="h is the heat ratio at RPM: p and q stay fixed (one brush), so at "
                    "speed n the heat ratio is h (n / RPM)^(k+1) (k = 0, 1, 2 by mechanism)")
     add_q_option(p)
