@@ -137,7 +137,6 @@ def analyse(path: str, rel: str, machine: str | None) -> dict:
     """Replay and diagnose one recording; never raises (errors become the ``error`` field).
 
     Runs in a Dask worker process; returns plain JSON-ready data."""
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     from monitor.apps.replay import replay
 
     t0 = time.perf_counter()
