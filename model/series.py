@@ -51,7 +51,7 @@ class _Operators:
             rc.append((r, c))
             pattern = pattern + sp.csr_matrix((np.ones(len(r)), (r, c)), shape=(n, n))
         pc = sp.coo_matrix(pattern + pattern.T)
-        perm, bw = _band_order(system, pc)
+        perm, bw = system.band_layout()  # the narrowest of natural, attach, RCM
         self.perm, self.kl, self.ku = perm, bw, bw
         inv = np.empty_like(perm)
         inv[perm] = np.arange(n)
@@ -152,31 +152,6 @@ def _pair_pattern(indices, indptr, n):
     return idx2, np.asarray(indptr) * 2, gather
 
 
-def _band_order(system: RotorSystem, pattern):
-    """DOF order with the narrowest band among RCM and "attach" (cached per system).
-
-    "attach" keeps the shaft DOFs in node order and puts each other DOF (pedestals)
-    right after the highest shaft DOF it couples to: a pedestal then widens the band
-    by its own DOFs only, where RCM on the whole pattern often does worse.
-    """
-    n, nr = system.n, system.rotor_dofs or system.n
-    key = np.arange(n, dtype=float)
-    off = pattern.row >= nr
-    for i in np.unique(pattern.row[off]):
-        nb = pattern.col[(pattern.row == i) & (pattern.col < nr)]
-        if len(nb):
-            key[i] = nb.max() + 0.5
-    cands = [np.argsort(key, kind="stable"), system.band_layout()[0]]
-    best = None
-    for perm in cands:
-        inv = np.empty_like(perm)
-        inv[perm] = np.arange(n)
-        bw = int(np.max(np.abs(inv[pattern.row] - inv[pattern.col]), initial=0))
-        if best is None or bw < best[1]:
-            best = (np.asarray(perm), bw)
-    return best
-
-
 def operators(system: RotorSystem) -> _Operators:
     ops = _OPS.get(system)
     if ops is None:
@@ -228,7 +203,7 @@ class BandedA:
     The same interface as :class:`model.system.BandedDynamicStiffness` (``factor``,
     ``solve``, ``mass_apply``, ``damping_apply``, ``stiffness_apply``,
     ``derivative_apply``), built from the per-system :class:`_Operators` with plain array
-    arithmetic, on the narrower of the RCM and "attach" DOF orders.
+    arithmetic, on the DOF order of :meth:`model.system.RotorSystem.band_layout`.
     """
 
     def __init__(self, ops: _Operators, speed: float, tables=None):

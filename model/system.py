@@ -318,22 +318,30 @@ class RotorSystem:
 
         ``perm[k]`` is the DOF stored at banded position k; every stored entry (i, j) of
         M, G, K0, C0, K_R and every table block satisfies |inv[i] - inv[j]| <= bandwidth
-        (inv the inverse permutation). Reverse Cuthill-McKee on :meth:`sparsity_pattern`,
-        or the natural order when that is as narrow (rotor DOFs are).
+        (inv the inverse permutation). The narrowest of three orders on
+        :meth:`sparsity_pattern`: natural; "attach" (shaft DOFs in node order, each other
+        DOF, i.e. a pedestal's, right after the highest shaft DOF it couples to, so a
+        pedestal widens the band by its own DOFs only: tg450 9 instead of 13); reverse
+        Cuthill-McKee.
         """
         if "perm" not in self._banded:
-            pattern = self.sparsity_pattern()
-            perm = np.asarray(reverse_cuthill_mckee(pattern, symmetric_mode=True))
-            coo = pattern.tocoo()
-            nat = int(np.max(np.abs(coo.row - coo.col)))
-            inv = np.empty_like(perm)
-            inv[perm] = np.arange(len(perm))
-            rcm = int(np.max(np.abs(inv[coo.row] - inv[coo.col])))
-            if nat <= rcm:
-                perm, bw = np.arange(self.n), nat
-            else:
-                bw = rcm
-            self._banded["perm"] = (perm, bw)
+            coo = self.sparsity_pattern().tocoo()
+            n, nr = self.n, self.rotor_dofs or self.n
+            key = np.arange(n, dtype=float)
+            for i in range(nr, n):
+                nb = coo.col[(coo.row == i) & (coo.col < nr)]
+                if len(nb):
+                    key[i] = nb.max() + 0.5
+            cands = [np.arange(n), np.argsort(key, kind="stable"),
+                     np.asarray(reverse_cuthill_mckee(self.sparsity_pattern(), symmetric_mode=True))]
+            best = None
+            for perm in cands:
+                inv = np.empty_like(perm)
+                inv[perm] = np.arange(n)
+                bw = int(np.max(np.abs(inv[coo.row] - inv[coo.col]), initial=0))
+                if best is None or bw < best[1]:
+                    best = (perm, bw)
+            self._banded["perm"] = best
         return self._banded["perm"]
 
 
