@@ -59,7 +59,9 @@ def make(name: str, here: Path = HERE) -> Path:
         from monitor.io.csvfile import write_csv
 
         csv = here / f"{name}.csv"
-        write_csv(csv, rec, layout="long")
+        # samples only, no metadata line: a plain historian export that names no machine
+        # (tests/test_replay.py: replay and diagnose say why they need --machine)
+        write_csv(csv, rec.samples, layout="long")
         csv.chmod(0o644)  # io_csv writes through mkstemp (mode 0600)
     return out
 

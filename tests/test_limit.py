@@ -187,7 +187,7 @@ def test_below_threshold_says_so(tg450):
     lc = limit_cycle(tg450, 3600 * RPM, "velocity", 0.5, SaturationLaw("rational", 20.0))
     assert lc.status == "below_threshold" and not lc.exists
     assert "below the threshold" in lc.message and "no limit cycle" in lc.message
-    assert lc.h_star == pytest.approx(0.9657, rel=1e-3)
+    assert lc.h_star == pytest.approx(0.9625, rel=1e-3)  # tg450 velocity threshold at 3600 rpm (issue 16 refit; was 0.9657)
     assert np.all(np.isnan(lc.orbit_um_pp)) and np.all(np.isnan(lc.probe_radius_um_pp))
     assert lc.to_dict()["stable"] is None
 

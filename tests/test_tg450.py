@@ -187,6 +187,32 @@ def test_table2_mode_order(machines):
     assert classify(s, m)[:4] == ["GEN1h", "GEN1v", "GEN2h", "GEN2v"]
 
 
+# Table 2's mode numbers k (1 = lowest at 3600 rpm): SR v is the paper's 8th mode
+PAPER_K = {"GEN1h": 1, "GEN1v": 2, "GEN2h": 3, "GEN2v": 4, "SRh": 5, "SRv": 8}
+
+
+def test_table2_mode_numbers(machines):
+    """The Table 2 modes are the model's modes k = 1-5 and 8 at 3600 rpm, in the paper's order.
+
+    The five lowest modes are Table 2's first five (no other mode below SR h: issue 16's
+    52 Hz DE pedestal mode is gone), each within the tolerances, and exactly two modes
+    (the paper's unreported k = 6, 7) lie between SR h and SR v.
+    """
+    s = machines["tg450"]
+    got = table2_modes(s)
+    m = modes(s, 3600 * RPM, 16)
+    order = np.argsort(m.wd_hz)
+    k = {lab: int(np.flatnonzero(order == i)[0]) + 1 for lab, (_, _, i) in got.items()}
+    assert k == PAPER_K
+    lowest = [lab for lab in PAPER_K if PAPER_K[lab] <= 5]
+    assert [got[lab][2] for lab in lowest] == list(order[:5])
+    for lab, (f, zeta) in TABLE2.items():
+        assert abs(got[lab][0] - f) <= 0.02 * f and damping_ok(got[lab][1], zeta), lab
+    # the nearest modes not in Table 2 keep clear of the SR modes
+    others = np.sort([m.wd_hz[i] for i in range(len(m.wd_hz)) if i not in {v[2] for v in got.values()}])
+    assert others[0] > 1.02 * got["SRh"][0] and others[2] > 1.02 * got["SRv"][0]
+
+
 def test_horizontal_sr_mode_at_its_critical_speed(machines):
     n, zeta = sr_crossing(machines["tg450"], "h", [3200.0, 3300.0, 3400.0, 3500.0])
     assert abs(n - 3310) <= 0.02 * 3310

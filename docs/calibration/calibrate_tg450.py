@@ -27,6 +27,8 @@ Targets (residual = error / scale):
   damping ratio 20 % (/ 1 point);
 * the same numbers kept inside ``BAND`` (85 %) of their tolerance bands (one-sided
   penalties, steep), so that the chart-shape penalties cannot push one out of them;
+* the paper's mode numbers at 3600 rpm (Table 2: k = 1-5, 8): no other mode below SR h and
+  exactly two between SR h and SR v, each at least ``MODE_GAP`` (3 %) away (one-sided);
 * every rotor mode at 3600 and 6000 rpm (1000-6000 rpm in the report) stable with a
   damping ratio >= 0.2 %;
 * thermal deflection per kelvin of SR1, SR2 at the middle of the paper's h and v
@@ -121,6 +123,7 @@ OBS_REF = {3200: (1.1522, 1.3469), 3500: (0.8943, 0.6924), 3600: (0.9607, 0.5535
 OBS_TOL = 0.02
 BAND = 0.85  # hard-ish limit: fraction of the tolerance band of Table 2 and the critical speed
 DISP_MARGIN = 0.02  # displacement model: spiral rate omega / q <= -DISP_MARGIN at every chart speed
+MODE_GAP = 0.03  # the nearest other mode at least 3 % above SR h (below it) and SR v (the third)
 STEEP = 0.35  # Re g at 3800 rpm <= STEEP * max Re g at 2000-3000 rpm (threshold x ~3)
 
 
@@ -200,8 +203,8 @@ def evaluate(p, stab_speeds=(1000, 2000, 3000, 4000, 5000, 6000)):
     chv = stability_chart(s, np.array(sorted(OBS_REF)) * RPM, ("velocity",), q=1e-3)
     res["obs"] = (chv.governing("velocity"), _governing_omega(chv, "velocity") / 1e-3)
     res["n_below_SRh"] = int(np.sum(m.wd_hz < res["modes"]["SRh"][0] - 1e-9))
-    others = [m.wd_hz[i] for i in range(len(m.wd_hz)) if i not in idx.values()]
-    res["lowest_other_hz"] = float(min(others)) if others else np.inf
+    res["order"] = tb.paper_order(s, m, idx)
+    res["others_hz"] = sorted(float(m.wd_hz[i]) for i in range(len(m.wd_hz)) if i not in idx.values())
     return res
 
 
@@ -231,6 +234,11 @@ def residuals(p, x=None, x0=None, stab_speeds=(1000, 2000, 3000, 4000, 5000, 600
     # clean slip-ring modes: most of their kinetic energy on the slip-ring shaft
     add("clean SR modes", *[max(0.0, 0.55 - e["sr_share"][d]) / 0.05 for d in "hv"])
     add("rotor stability", max(0.0, 0.002 - e["min_zeta"]) / 0.0005)
+    # the paper's mode numbers (Table 2: k = 1-5 and 8): no other mode below SR h, exactly two
+    # between SR h and SR v, each kept MODE_GAP away (sorted frequencies: continuous in p)
+    oth, fh, fv = e["others_hz"], e["modes"]["SRh"][0], e["modes"]["SRv"][0]
+    add("mode order: none below SR h", max(0.0, (1 + MODE_GAP) * fh - oth[0]) / (0.01 * fh))
+    add("mode order: two between SR h and v", max(0.0, (1 + MODE_GAP) * fv - oth[2]) / (0.01 * fv))
     for nm, (th, tv) in UM_PER_K.items():  # within 10 % of both h and v: aim at the middle
         add(f"{nm} um/K", (e["um_per_K"][nm][0] - 0.5 * (th + tv)) / (0.5 * (th + tv)) / 0.02)
     g = e["g"]
@@ -277,6 +285,8 @@ def report(p, e=None):
     print(f"SRh at {CRIT[0]:.0f} rpm: {fc:.2f} Hz (1x = {CRIT[0] / 60:.2f} Hz), damping {100 * zc:.1f} % (paper ~20 %)")
     print(f"least rotor-mode damping 1000-6000 rpm: {100 * e['min_zeta']:.2f} %")
     print(f"modes below the SR h mode at 3600 rpm: {e['n_below_SRh']} (paper: 4)")
+    print(f"paper's mode numbers k of the Table 2 modes at 3600 rpm: {e['order']} (paper: 1, 2, 3, 4, 5, 8); "
+          f"other modes {', '.join(f'{f:.1f}' for f in e['others_hz'][:4])} Hz")
     for nm, (h, v) in e["um_per_K"].items():
         th, tv = UM_PER_K[nm]
         print(f"{nm}: {h:.3f} um/K (h) {v:.3f} (v); paper {th} / {tv}; "

@@ -45,27 +45,27 @@ TG450 = {
     "body_od": 1.1, "body_length": 5.8, "body_E_factor": 0.6966, "body_rho": 7700,  # equivalent body section
     "journal_od": 0.5, "journal_len": 0.6,
     "shaft_end_od": 0.5, "shaft_end_len": 0.4,  # DE shaft end (coupling side)
-    "seal_od": 0.4981, "seal_len": 1.1,  # H2 seal and fan hub
-    "ew_od": 0.5516, "ew_len": 1,  # shaft under the retaining ring
-    "nde_ew_od": 0.5537, "nde_seal_od": 0.5017,  # the NDE shaft end may differ from the DE end
+    "seal_od": 0.4825, "seal_len": 1.1,  # H2 seal and fan hub
+    "ew_od": 0.551, "ew_len": 1,  # shaft under the retaining ring
+    "nde_ew_od": 0.5528, "nde_seal_od": 0.486,  # the NDE shaft end may differ from the DE end
     "ring_mass": 3000, "ring_od": 1.1, "ring_id": 0.75,  # retaining ring + end winding, per end
     "fan_mass": 500, "fan_od": 1,
     "coupling_mass": 700, "coupling_od": 0.9,
     "flange_od": 0.65, "flange_len": 0.2,  # coupling flange to the slip-ring shaft
     # --- slip-ring shaft (positions from the NDE bearing)
-    "sr_od": 0.3154, "sr_span": 2.78,  # span = NDE bearing to END bearing
-    "sr1_pos": 1.925, "sr2_pos": 1.112,  # ring centres
-    "ring_width": 0.18, "sr_ring_od": 0.4302, "sr_ring_mass": 228.8,  # seat = ring width; D = ring OD
-    "srfan_pos": 1.086, "srfan_mass": 308.7, "srfan_od": 0.8,
-    "end_journal_od": 0.2341, "end_journal_len": 0.4, "stub_len": 0.2,
+    "sr_od": 0.304, "sr_span": 2.735,  # span = NDE bearing to END bearing
+    "sr1_pos": 1.909, "sr2_pos": 1.094,  # ring centres
+    "ring_width": 0.18, "sr_ring_od": 0.4208, "sr_ring_mass": 228.7,  # seat = ring width; D = ring OD
+    "srfan_pos": 1.135, "srfan_mass": 316.2, "srfan_od": 0.8,
+    "end_journal_od": 0.2231, "end_journal_len": 0.4, "stub_len": 0.2,
     # --- bearings at rated speed (N/m, N s/m); speed exponents ek_*, ec (k ~ n^ek, c ~ n^ec)
-    "DE": {"kxx": 1.096e+09, "kyy": 3.993e+09, "kxy": 4e+07, "kyx": -8e+07, "cxx": 1.729e+06, "cyy": 1.618e+07, "cxy": 0, "cyx": 0, "ek_xx": 0.1, "ek_yy": -0.2, "ek_x": 0.5, "ec": -1},
-    "NDE": {"kxx": 5.878e+08, "kyy": 6.568e+09, "kxy": 4e+07, "kyx": -8e+07, "cxx": 1.453e+06, "cyy": 5.75e+06, "cxy": 0, "cyx": 0, "ek_xx": 0.1, "ek_yy": -0.2, "ek_x": 0.5, "ec": -1},
-    "END": {"kxx": 2.463e+08, "kyy": 1.035e+09, "kxy": 1e+07, "kyx": -3e+07, "cxx": 1.637e+05, "cyy": 1.165e+06, "cxy": 0, "cyx": 0, "ek_xx": 0, "ek_yy": 0.2, "ek_x": 0.5, "ec": -1.055},
+    "DE": {"kxx": 1.189e+09, "kyy": 2.418e+09, "kxy": 4e+07, "kyx": -8e+07, "cxx": 2.017e+06, "cyy": 7.008e+06, "cxy": 0, "cyx": 0, "ek_xx": 0.1, "ek_yy": -0.2, "ek_x": 0.5, "ec": -1},
+    "NDE": {"kxx": 5.738e+08, "kyy": 6.971e+09, "kxy": 4e+07, "kyx": -8e+07, "cxx": 1.399e+06, "cyy": 9.8e+06, "cxy": 0, "cyx": 0, "ek_xx": 0.1, "ek_yy": -0.2, "ek_x": 0.5, "ec": -1},
+    "END": {"kxx": 2.63e+08, "kyy": 2.015e+09, "kxy": 1e+07, "kyx": -3e+07, "cxx": 1.38e+05, "cyy": 1.96e+06, "cxy": 0, "cyx": 0, "ek_xx": 0, "ek_yy": 0.2, "ek_x": 0.5, "ec": -0.6098},
     # --- pedestals (kg, N/m); zeta = damping as a fraction of the pedestal's own critical
-    "ped_DE": {"mx": 6000, "my": 6000, "kx": 1.399e+09, "ky": 9.528e+08, "zeta": 0.03},
-    "ped_NDE": {"mx": 6000, "my": 6000, "kx": 3.108e+09, "ky": 5.125e+09, "zeta": 0.03},
-    "ped_END": {"mx": 1500, "my": 1500, "kx": 7.392e+08, "ky": 3.78e+09, "zeta": 0.03},
+    "ped_DE": {"mx": 6000, "my": 6000, "kx": 1.448e+09, "ky": 3.583e+09, "zeta": 0.03},
+    "ped_NDE": {"mx": 6000, "my": 6000, "kx": 2.998e+09, "ky": 4.213e+09, "zeta": 0.03},
+    "ped_END": {"mx": 1500, "my": 1500, "kx": 6.916e+08, "ky": 4.999e+09, "zeta": 0.03},
     "mesh": 0.2,
 }
 
@@ -294,6 +294,17 @@ def energy_fractions(system, m, z_split):
     ped = e[nr:].sum(0)
     tot = gen + sr + ped
     return np.stack([gen / tot, sr / tot, ped / tot], axis=1)
+
+
+def paper_order(system, m, idx):
+    """Mode numbers k (1 = lowest, by frequency in ``m``) of the Table 2 modes ``idx``.
+
+    ``idx``: {label: index into m} as ``calibrate_tg450.pick`` gives it. The paper numbers
+    the six modes of Table 2 k = 1, 2, 3, 4, 5, 8 (two unreported modes lie between the
+    horizontal and the vertical SR mode).
+    """
+    rank = np.argsort(np.argsort(m.wd_hz, kind="stable"), kind="stable")
+    return {key: (int(rank[i]) + 1 if i is not None else None) for key, i in idx.items()}
 
 
 def classify(system, m, body, z_split):
