@@ -217,3 +217,27 @@ def test_one_direction_rule():
     assert spiral_direction(2 * DIRECTION_RTOL * W, W) == "forward"
     assert spiral_direction(-2 * DIRECTION_RTOL * W, W) == "backward"
     assert spiral_direction(-0.5 * DIRECTION_RTOL, 0.1) == "none"  # max(1, W) below 1 rad/s
+
+
+def test_pedestal_dofs_sit_next_to_their_bearing_node_and_reduced_equals_dense():
+    """band_layout ("attach" order) keeps a pedestal rotor at the element's half-bandwidth 9
+    (RCM and the natural order are wider on it), covers every stored entry, and the reduced
+    solver on that order gives the dense reference's thermal eigenvalues."""
+    from model import load_machine
+    from scipy.sparse.csgraph import reverse_cuthill_mckee
+
+    system = load_machine("demo_sr")
+    assert system.n > system.rotor_dofs  # pedestal DOFs after the rotor DOFs
+    perm, bw = system.band_layout()
+    coo = system.sparsity_pattern().tocoo()
+    inv = np.empty_like(perm)
+    inv[perm] = np.arange(len(perm))
+    assert sorted(perm) == list(range(system.n)) and np.max(np.abs(inv[coo.row] - inv[coo.col])) == bw == 9
+    rcm = np.asarray(reverse_cuthill_mckee(system.sparsity_pattern(), symmetric_mode=True))
+    inv[rcm] = np.arange(len(rcm))
+    assert min(np.max(np.abs(coo.row - coo.col)), np.max(np.abs(inv[coo.row] - inv[coo.col]))) > bw
+    W = 3600 * np.pi / 30
+    inputs = shared_heat_ratio(system, W, "velocity", 2.0, 1e-3)
+    a = thermal_modes(system, W, inputs, "reduced")
+    b = thermal_modes(system, W, inputs, "dense")
+    np.testing.assert_allclose(np.sort_complex(a.eigenvalues), np.sort_complex(b.eigenvalues), rtol=0, atol=1e-9 * W)
