@@ -63,7 +63,7 @@ from .errors import ModelError, SolverError, SpiralwatchError
 from .stability import thresholds_at
 from .system import RotorSystem
 from .system import _readonly as _ro
-from .thermal import HeatInput, ReducedProblem, mechanism_name, mechanism_order, thermal_modes
+from .thermal import HeatInput, ReducedProblem, _thermal_reduced, mechanism_name, mechanism_order, thermal_modes
 
 LAWS = ("rational", "tanh", "table")
 STATUSES = ("limit_cycle", "below_threshold", "no_threshold", "unbounded", "solver_failed")
@@ -419,7 +419,7 @@ class _Problem:
         scale = self.q / self.W ** (self.k + 1)
         inputs = [HeatInput(nm, self.mech, self.q, float(hj) * scale) for nm, hj in zip(self.names, self.heat(orbits))]
         self.evaluations += 1
-        tm = thermal_modes(self.system, self.W, inputs)
+        tm = _thermal_reduced(self.system, self.W, tuple(inputs), prob=self.prob)  # shares prob's LU cache
         i = int(np.argmax(tm.alpha_per_s))
         lam = complex(tm.eigenvalues[i])
         sigma, w, z = mode_amplitudes(self.prob, self.probe_c, lam, np.asarray(tm.hotspot_shape[i]))
