@@ -12,20 +12,40 @@ Pure numerics over numpy/scipy; never imports ``monitor`` or plotting libraries.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from .campbell import Campbell, Modes, campbell_diagram, modes, track_modes
 from .errors import MachineFileError, ModelError, SolverError, SpiralwatchError
-from .rotor import Rotor, assemble
-from .stability import StabilityChart, stability_chart
-from .system import RotorSystem
-from .thermal import (
-    MECHANISMS,
-    HeatInput,
-    ThermalModes,
-    loop_gains,
-    shared_heat_ratio,
-    thermal_modes,
-)
+from .mechanisms import MECHANISMS
+
+if TYPE_CHECKING:
+    from .rotor import Rotor
+    from .system import RotorSystem
+
+# The numerical API is imported on first use (PEP 562): ``import model`` and the CLI's
+# parser stay free of scipy (about 1.5 s of start-up on a loaded 2-core machine).
+_LAZY = {
+    "Campbell": "campbell", "Modes": "campbell", "campbell_diagram": "campbell", "modes": "campbell",
+    "track_modes": "campbell", "Rotor": "rotor", "assemble": "rotor", "StabilityChart": "stability",
+    "stability_chart": "stability", "RotorSystem": "system", "HeatInput": "thermal",
+    "ThermalModes": "thermal", "loop_gains": "thermal", "shared_heat_ratio": "thermal",
+    "thermal_modes": "thermal",
+}
+
+
+def __getattr__(name: str):
+    mod = _LAZY.get(name)
+    if mod is None:
+        raise AttributeError(f"module 'model' has no attribute {name!r}")
+    import importlib
+
+    value = getattr(importlib.import_module(f".{mod}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_LAZY))
+
 
 MACHINES_DIR = Path(__file__).parent / "machines"
 
@@ -55,7 +75,7 @@ def _resolve(spec) -> Path:
     )
 
 
-def load_rotor(spec) -> Rotor:
+def load_rotor(spec) -> "Rotor":
     """The FE description of a machine file or ROSS rotor file (not for ``.npz``)."""
     path = _resolve(spec)
     if path.suffix == ".npz":
@@ -72,7 +92,7 @@ def load_rotor(spec) -> Rotor:
     return load_machine_file(path)
 
 
-def load_machine(spec) -> RotorSystem:
+def load_machine(spec) -> "RotorSystem":
     """Load a machine by shipped name or path and assemble it.
 
     Accepts a machine file (TOML), a ROSS rotor file (TOML from ``ross.Rotor.save``;
@@ -83,4 +103,6 @@ def load_machine(spec) -> RotorSystem:
         from .matrices import load_matrices
 
         return load_matrices(path)
+    from .rotor import assemble
+
     return assemble(load_rotor(path))

@@ -12,21 +12,24 @@ from __future__ import annotations
 import csv
 import math
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 import model
-from model.limit import SaturationLaw, compare_limit_cycles, heat_ratio_at, limit_cycles
 from monitor.cli import (RPM, CliError, MECHANISM_LABELS, PROG, Progress, _float_type, _table, add_compare_option,
                          add_hotspots_option, add_json_option, add_machine_argument, add_plot_option, add_q_option,
                          add_speeds_option, command, emit_json, warn)
 from monitor.cli import model_cmd  # declares the "model" group
 from monitor.io.validate import MAX_SPEED_RPM
 
+if TYPE_CHECKING:  # imported where used: the parser must not load scipy
+    from model.limit import SaturationLaw
+
 SCHEMA = "spiralwatch.model.limit/1"
 
 
-def read_law_table(path: Path, s_sat_um_pp: float) -> SaturationLaw:
+def read_law_table(path: Path, s_sat_um_pp: float) -> "SaturationLaw":
     """A tabulated law from a CSV file of rows ``r,f`` (r = s / s_sat; header and # comments allowed)."""
     rows = []
     try:
@@ -47,6 +50,8 @@ def read_law_table(path: Path, s_sat_um_pp: float) -> SaturationLaw:
     if not rows:
         raise CliError(f"--law-table {str(path)!r}: no rows r,f")
     r, f = zip(*rows)
+    from model.limit import SaturationLaw
+
     return SaturationLaw.table(r, f, s_sat_um_pp, source=str(path))
 
 
@@ -81,9 +86,11 @@ def _args(p):
     add_plot_option(p, "the limit-circle radius at the probes and the hot-spot orbit against speed")
 
 
-def _law(args) -> SaturationLaw:
+def _law(args) -> "SaturationLaw":
     if args.law_table is not None:
         return read_law_table(args.law_table, args.saturation_um_pp)
+    from model.limit import SaturationLaw
+
     return SaturationLaw(args.law, args.saturation_um_pp)
 
 
@@ -123,7 +130,7 @@ def _radius_table(cycles):
     return _table(["rpm"] + list(probes), rows) if rows else ""
 
 
-def plot_limit_cycles(cycles, path, *, compare=None, machine="", compare_name="", law: SaturationLaw | None = None):
+def plot_limit_cycles(cycles, path, *, compare=None, machine="", compare_name="", law: "SaturationLaw | None" = None):
     """Limit-circle radius at each probe (top) and largest hot-spot orbit (bottom) against speed."""
     from model.plots import _pyplot, _save
 
@@ -174,6 +181,8 @@ def plot_limit_cycles(cycles, path, *, compare=None, machine="", compare_name=""
     arguments=_args,
 )
 def cmd_model_limit(args) -> int:
+    from model.limit import compare_limit_cycles, heat_ratio_at, limit_cycles
+
     system = model_cmd._load(args)
     names = model_cmd._check_hotspots(system, args.hotspots)
     law = _law(args)
