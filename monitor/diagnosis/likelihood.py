@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 import scipy.linalg as sla
-from scipy.stats import chi2 as _chi2
+from scipy.special import chdtrc
 
 from model.thermal import ReducedProblem, _Q, _small_eig, mechanism_order
 
@@ -31,6 +31,15 @@ def _quasi_static_gains(E0, W, k, q_ref=1e-3):
     fin = np.isfinite(hs) & (np.abs(hs) > 0)
     idx = np.flatnonzero(fin)[np.argsort(np.abs(hs[fin]))][: m2 // 2]
     return 1.0 / hs[idx], vs[:, idx]
+
+
+def _chi2_sf(x, dof):
+    """Survival function of the chi^2 distribution, P(X > x) on dof degrees of freedom.
+
+    scipy.special.chdtrc (the same numbers as scipy.stats.chi2.sf without importing
+    scipy.stats, which costs the command line about 0.6 s).
+    """
+    return chdtrc(dof, x)
 
 
 def _quadrant_chi2(m, C):
@@ -247,26 +256,51 @@ def _global_fit(fits, obs_list, k, st: DiagnosisSettings):
         return x[0], x[1], x[2:2 + n], x[2 + n:2 + 2 * n]
 
     def resid(x, with_penalty=True):
+        return _resid_jac(x, with_penalty, False)
+
+    def jac(x):
+        return _resid_jac(x, True, True)
+
+    def _resid_jac(x, with_penalty, want_jac):
+        # residual rows and, for want_jac, their exact Jacobian (the max(0, .) rows are
+        # one-sided: zero slope where inactive); parameters (ln q0, ln v0, eta_q, eta_p)
         lq, lv, eq, ep = split(x)
         out = []
+        jr = []  # per row: list of (column, derivative)
         pen = [max(0.0, lqlo - lq) / w, max(0.0, lq - lqhi) / w]
+        jpen = [[(0, -1.0 / w)] if lq < lqlo else [], [(0, 1.0 / w)] if lq > lqhi else []]
         for i, (lc, uv, Li, su, sv, scale) in enumerate(data):
             u = math.exp(lq + eq[i])
             v = math.exp(lv + ep[i]) * scale
+            cq, cp = 2 + i, 2 + n + i
             if lc == "off":
-                out.append((uv[0] - u) / su)
-                out.append(0.0)
+                out += [(uv[0] - u) / su, 0.0]
+                jr += [[(0, -u / su), (cq, -u / su)], []]
             elif lc:
                 out.append((uv[0] - u) / su)
+                jr.append([(0, -u / su), (cq, -u / su)])
                 out.append(max(0.0, uv[1] - v) / sv)
+                jr.append([(1, -v / sv), (cp, -v / sv)] if uv[1] > v else [])
             else:
                 out.extend(Li @ (uv - np.array([u, v])))
-            out.append(eq[i] / sq)
-            out.append(ep[i] / sp)
+                for row in Li:
+                    jr.append([(0, -row[0] * u), (cq, -row[0] * u), (1, -row[1] * v), (cp, -row[1] * v)])
+            out += [eq[i] / sq, ep[i] / sp]
+            jr += [[(cq, 1.0 / sq)], [(cp, 1.0 / sp)]]
             if lc != "off":
                 lh = lv + ep[i] + math.log(scale) - lq - eq[i]
+                dlh = [(1, 1.0), (cp, 1.0), (0, -1.0), (cq, -1.0)]
                 pen += [max(0.0, lhlo - lh) / w, max(0.0, lh - lhhi) / w]
-        return np.array(out + (pen if with_penalty else []))
+                jpen += [[(c, -d / w) for c, d in dlh] if lh < lhlo else [],
+                         [(c, d / w) for c, d in dlh] if lh > lhhi else []]
+        if not want_jac:
+            return np.array(out + (pen if with_penalty else []))
+        rows_j = jr + (jpen if with_penalty else [])
+        J = np.zeros((len(rows_j), 2 + 2 * n))
+        for r, entries in enumerate(rows_j):
+            for c, d in entries:
+                J[r, c] += d
+        return J
 
     starts = []
     for lc, uv, _, _, _, sc in data:
@@ -286,7 +320,7 @@ def _global_fit(fits, obs_list, k, st: DiagnosisSettings):
         x0 = np.concatenate([[np.clip(lq0, lo[0] + 1e-6, hi[0] - 1e-6), np.clip(lv0, lo[1] + 1e-6, hi[1] - 1e-6)],
                              np.zeros(2 * n)])
         try:
-            sol = least_squares(resid, x0, bounds=(lo, hi), method="trf", x_scale=1.0, xtol=1e-10, ftol=1e-10,
+            sol = least_squares(resid, x0, jac=jac, bounds=(lo, hi), method="trf", x_scale=1.0, xtol=1e-10, ftol=1e-10,
                                 max_nfev=200)
         except (ValueError, FloatingPointError):
             continue
@@ -383,7 +417,7 @@ def _evaluate(cand: Candidate, seg_models, obs_list, hot_index, probe_names, st:
                                f"({', '.join(f.pattern_probes) or 'none'}); needs two or more"))
         else:
             loglik -= f.pattern_chi2
-            pv = float(_chi2.sf(2 * f.pattern_chi2, f.pattern_dof))
+            pv = float(_chi2_sf(2 * f.pattern_chi2, f.pattern_dof))
             worst = ""
             if f.pattern_probes:
                 bi = {p: o.b[o.probes.index(p)] for p in f.pattern_probes}
@@ -408,12 +442,12 @@ def _evaluate(cand: Candidate, seg_models, obs_list, hot_index, probe_names, st:
         loglik -= 0.5 * (gf["chi2"] + gf["penalty"])
         n_used = len(gf["segments"])
         if gf["dof"] > 0:
-            pv = float(_chi2.sf(gf["chi2"], gf["dof"]))
+            pv = float(_chi2_sf(gf["chi2"], gf["dof"]))
             ev.append(Evidence("cross-speed p, q", pv > 0.01, pv,
                                f"one (p, q) for {n_used} segments: chi^2 = {gf['chi2']:.3g} on {gf['dof']} dof "
                                f"(h ~ W^{k + 1}, q constant)"))
         else:
-            pv = float(_chi2.sf(gf["chi2"], 1)) if gf["chi2"] > 0 else 1.0
+            pv = float(_chi2_sf(gf["chi2"], 1)) if gf["chi2"] > 0 else 1.0
             ev.append(Evidence("fit q > 0, h > 0", gf["chi2"] < 4.0, gf["chi2"],
                                f"chi^2 = {gf['chi2']:.3g} to reach the measured (alpha, omega) with q > 0, h > 0"
                                "; cross-speed test void (needs two or more speeds)"))
