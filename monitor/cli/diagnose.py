@@ -179,6 +179,8 @@ def _uncertainty_text(unc) -> str:
 
 
 def _text_report(args, system, rows, diag, verdict, wi, t_ref) -> str:
+    from monitor.diagnosis.diagnosis import family_label
+
     out = [f"{args.recording}: diagnosis with machine {system.name}", "", "steady-speed pieces (time since start h:mm)"]
     tab = []
     for r in rows:
@@ -198,8 +200,8 @@ def _text_report(args, system, rows, diag, verdict, wi, t_ref) -> str:
     for r in diag.ranking[:10]:
         tab.append([r.label, f"{r.probability:.3f}", _fmt(r.q), _fmt(r.p), f"{r.passed}/{r.failed}"])
     out.append(_table(["candidate", "P", "q (1/s)", "p", "tests"], tab, "lrrrr"))
-    fam = ", ".join(f"{f}{' / ' + m if m else ''} {p:.3f}" for f, m, p in diag.families[:4])
-    out.append(f"  by location and mechanism: {fam}")
+    fam = ", ".join(f"{family_label(f, m) if m else f} {p:.3f}" for f, m, p in diag.families[:4])
+    out.append(f"  by location family and mechanism (members added): {fam}")
     out.append("")
     out.append(("IDENTIFIED: " if diag.identifiable else "") + verdict)
     top = diag.winner or diag.ranking[0]
@@ -223,8 +225,10 @@ def _text_report(args, system, rows, diag, verdict, wi, t_ref) -> str:
             out.append(f"  at rated {s.rated_speed_rpm:.0f} rpm: h = {_fmt(s.h_rated)}, h* = {_fmt(s.h_star_rated)}, "
                        f"margin {_fmt(s.margin_rated, '.2f')}")
         for sg in s.segments:
-            out.append(f"  {sg['speed_rpm']:.0f} rpm: {sg['observed']}"
+            mg = sg.get("model_growth")
+            out.append(f"  {sg['speed_rpm']:.0f} rpm: observed {sg['observed']}"
                        + (f", h = {sg['h']:.3g} vs h* = {_fmt(sg['h_star'])}" if sg.get("h") else "")
+                       + (f" (the model: {mg})" if mg else "")
                        + (f", q measured {sg['q_measured']:.3g} 1/s" if sg.get("q_measured") else ""))
         gm = s.governing_mode
         if gm:

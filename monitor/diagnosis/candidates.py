@@ -212,6 +212,20 @@ class Candidate:
     def key(self) -> str:
         return f"{self.location} / {self.mechanism}"
 
+    @property
+    def label(self) -> str:
+        """The candidate as printed: a multi-member candidate says "together", so it never
+        reads like the family verdict of the same name (:func:`family_label`)."""
+        joint = " together" if len(self.hotspots) > 1 else ""
+        return f"{self.location}{joint} / {self.mechanism}"
+
+
+def family_label(family: str, mechanism: str | None = None) -> str:
+    """A family verdict as printed ("family SR1+SR2 / velocity"; a one-member family is its
+    hot spot): distinct from the member candidate "SR1+SR2 together / velocity"."""
+    name = f"family {family}" if "+" in family else family
+    return name + (f" / {mechanism}" if mechanism else "")
+
 
 _KINDS = (
     (r"slip|\bsr\d*\b|^sr|brush|collector", "slip rings", "slip ring"),

@@ -54,7 +54,7 @@ from spiralwatch_errors import ModelError, SolverError
 
 from .candidates import (
     GROWTH_LABELS, NONE, RPM, Candidate, DiagnosisError, DiagnosisSettings, SegmentObservation, candidates,
-    describe_location, hotspot_families,
+    describe_location, family_label, hotspot_families,
 )
 from .likelihood import _SegmentModel, _evaluate, _none_loglik, _probe_shortage
 from .results import CandidateResult, Diagnosis, Evidence, SegmentFit, WinnerSummary
@@ -65,7 +65,8 @@ from .summary import chart_for, default_chart_speeds, governing_mode, summarize_
 __all__ = [
     "Candidate", "CandidateResult", "Diagnosis", "DiagnosisError", "DiagnosisSettings", "Evidence",
     "GROWTH_LABELS", "NONE", "RPM", "SegmentObservation", "SegmentFit", "WinnerSummary", "candidates",
-    "chart_for", "default_chart_speeds", "describe_location", "diagnose", "governing_mode", "hotspot_families",
+    "chart_for", "default_chart_speeds", "describe_location", "diagnose", "family_label", "governing_mode",
+    "hotspot_families",
     "summarize_winner", "unstable_ranges",
 ]
 
@@ -217,14 +218,14 @@ def diagnose(
     reasons = []
     n_probes = max(pattern_counts) if pattern_counts else 0
     speeds = sorted({round(o.speed_rpm, 3) for o in obs if o.heat_input})
-    rivals = [f"{f} / {m}" if m else f for f, m, pr in families[1:] if pr * st.ambiguity_ratio >= top_p]
+    rivals = [family_label(f, m) for f, m, pr in families[1:] if pr * st.ambiguity_ratio >= top_p]
     identifiable = top_f != NONE and top_p >= st.min_probability and top_p >= st.ambiguity_ratio * second_p
     if top_f == NONE and top_p >= st.min_probability:
         reasons.append("none of the declared hot spots and mechanisms explains the spiral (direction, growth, "
                        "cross-speed consistency or probe pattern fail for every candidate)")
     elif not identifiable:
         reasons.append(f"{len(rivals) + 1} explanations fit about equally well "
-                       f"({top_f + (' / ' + top_m if top_m else '')} {top_p:.2f}"
+                       f"({family_label(top_f, top_m)} {top_p:.2f}"
                        + "".join(f"; {x}" for x in rivals[:5]) + ")")
         if n_probes <= 1:
             reasons.append(f"{_probe_shortage(n_probes, unknown)}: the probe-pattern test is void, so locations "
@@ -234,19 +235,23 @@ def diagnose(
                            "(alpha, omega) exactly (two numbers, two unknowns q and h)")
         if len(used) < len(obs_all):
             reasons.append(f"{len(obs_all) - len(used)} segment(s) with less than a quarter turn unused")
-    if not identifiable:
-        reason = "not identifiable from these data: " + "; ".join(reasons)
-    else:
-        reason = (f"{top_f} / {top_m} with probability {top_p:.2f} "
-                  f"(runner-up {families[1][0] + (' / ' + families[1][1] if families[1][1] else '')} "
-                  f"{second_p:.2f})" if len(families) > 1 else f"{top_f} / {top_m}")
-        if n_probes <= 1:
-            notes.append(f"{_probe_shortage(n_probes, unknown)}: the probe-pattern test is void; the verdict rests "
-                         "on direction, growth and cross-speed consistency")
     winner = None
     if top_f != NONE:
         winner = max((r for r in ranked if r.candidate is not None and r.candidate.family == top_f
                       and r.candidate.mechanism == top_m), key=lambda r: r.probability)
+    if not identifiable:
+        reason = "not identifiable from these data: " + "; ".join(reasons)
+    else:
+        # the verdict is about the family (its members' probabilities added); the member that
+        # explains the data best is named apart from it
+        member = "" if winner.label == family_label(top_f, top_m) else \
+            f"; identified member: {winner.label} (p {winner.probability:.2f})"
+        reason = (f"{family_label(top_f, top_m)} with probability {top_p:.2f}{member} "
+                  f"(runner-up {family_label(families[1][0], families[1][1])} "
+                  f"{second_p:.2f})" if len(families) > 1 else f"{family_label(top_f, top_m)}{member}")
+        if n_probes <= 1:
+            notes.append(f"{_probe_shortage(n_probes, unknown)}: the probe-pattern test is void; the verdict rests "
+                         "on direction, growth and cross-speed consistency")
     summary = None
     if summarize and identifiable and winner is not None and winner.q is not None:
         try:

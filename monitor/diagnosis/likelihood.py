@@ -398,10 +398,16 @@ def _evaluate(cand: Candidate, seg_models, obs_list, hot_index, probe_names, st:
                     f"growth {at}", ok, (1.0 / g.real) if g.real > 0 else None,
                     "observed growing; " + (f"the model can grow above h* ~ {1 / g.real:.3g}" if ok
                                             else "the model cannot grow at this speed (Re G <= 0: no threshold)")))
-            else:
+            elif gl == "decaying":
                 ev.append(Evidence(f"growth {at}", True, (1.0 / g.real) if g.real > 0 else None,
-                                   f"observed {gl.replace('_', ' ')}; possible for h below the threshold"
-                                   + (" (at it for a limit circle)" if gl == "limit_circle" and g.real > 0 else "")))
+                                   "observed decaying; possible for h below the threshold"
+                                   + (f" h* ~ {1 / g.real:.3g}" if g.real > 0 else " (none at this speed)")))
+            else:  # saturating or a limit circle: the linear heat input reaches the threshold
+                ok = g.real > 0
+                ev.append(Evidence(f"growth {at}", ok, (1.0 / g.real) if ok else None,
+                                   f"observed {gl.replace('_', ' ')}; " + (
+                                       f"the linear h must reach h* ~ {1 / g.real:.3g}, the saturated h falls to "
+                                       "it" if ok else "the model cannot grow at this speed (Re G <= 0)")))
             ev.append(Evidence(f"h > 0 {at}", f.v > 0, f.h, f"h q = {f.v:.3g} 1/s implied"))
             ev.append(Evidence(f"q > 0 {at}", f.q > 0, f.q, f"q = {f.q:.3g} 1/s implied"))
             if not f.feasible:
@@ -463,6 +469,7 @@ def _evaluate(cand: Candidate, seg_models, obs_list, hot_index, probe_names, st:
         ev.append(Evidence("h in range", ch < 4.0, max(hs) if hs else None,
                            "h = " + ", ".join(f"{x:.3g}" for x in hs)
                            + f"; plausible {st.h_range[0]:g}-{st.h_range[1]:g}"))
+        ev.extend(_growth_vs_threshold(fits, obs_list, h_seg, qf, pf, st))
         for sg in gf["segments"]:
             if sg["limit_circle"] and sg["h_seen"] is not None:
                 okl = sg["h_model"] >= 0.8 * sg["h_seen"]
@@ -473,6 +480,43 @@ def _evaluate(cand: Candidate, seg_models, obs_list, hot_index, probe_names, st:
                                    + f"; the linear heat ratio there is {sg['h_model']:.3g}"
                                    + (" (reaches it: consistent)" if okl else " (falls short)")))
     return loglik, fits, ev, q, qf, p, pf, tuple(h_seg)
+
+
+def _growth_vs_threshold(fits, obs_list, h_seg, q_factor, p_factor, st: DiagnosisSettings):
+    """Evidence: the observed growth label agrees with the candidate's own h vs h* per segment.
+
+    h is the cross-speed estimate p W^(k+1) / q, h* = 1 / Re G the quasi-static threshold
+    of the matched mode. The label disagrees when ln(h / h*) lies beyond 2 sigma on the
+    wrong side, sigma from the 1-sigma factors of q and p and the eigenvalue model error:
+    growing, saturating or a limit circle need h >= h* (the linear heat input reaches the
+    threshold), decaying needs h <= h*.
+    """
+    out = []
+    lq = math.log(q_factor) if q_factor else 0.0
+    lp = math.log(p_factor) if p_factor else 0.0
+    sig = math.sqrt(lq**2 + lp**2 + st.eig_model_error**2)
+    for f, o, h in zip(fits, obs_list, h_seg):
+        if f is None or not o.heat_input or h is None or not h > 0:
+            continue
+        g = f.loop_gain
+        gl = o.growth_label
+        at = f"@{o.speed_rpm:g} rpm"
+        if g.real <= 0:
+            ok = gl == "decaying"
+            out.append(Evidence(f"growth vs h* {at}", ok, None,
+                                f"observed {gl.replace('_', ' ')}; no threshold at this speed: the candidate decays "
+                                "for every h" + ("" if ok else " (disagrees)")))
+            continue
+        h_star = 1.0 / g.real
+        x = math.log(h / h_star)
+        grows = gl != "decaying"
+        ok = x > -2 * sig if grows else x < 2 * sig
+        model_says = "grows" if x > 0 else "decays"
+        out.append(Evidence(f"growth vs h* {at}", bool(ok), h / h_star,
+                            f"observed {gl.replace('_', ' ')}; the candidate's h = {h:.3g} "
+                            f"{'>' if x > 0 else '<'} h* ~ {h_star:.3g}: it {model_says} here"
+                            + ("" if ok else " (disagrees)")))
+    return out
 
 
 def _probe_shortage(n_probes: int, unknown) -> str:

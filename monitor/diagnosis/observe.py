@@ -18,6 +18,7 @@ list for :func:`monitor.diagnosis.diagnosis.diagnose`; the replay and ``spiralwa
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 
@@ -153,6 +154,57 @@ def _profile_end(ts, Zs, whole, n_cand=10):
     for t_e in np.linspace(best[3] - step, best[3] + step, 9):  # refine the end time
         consider(t_e)
     return best[1], best[2], best[3]
+
+
+def _saturation_within(ts, Zs, fit, *, n_sigma=5.0):
+    """Does the growth rate fall inside one spiral fit? (a heat input saturating with amplitude)
+
+    Fits z_j = c_j + b_j exp(lam0 tau + beta tau^2 / 2), tau = t - t0 (the eigenvalue drifting
+    linearly, lam(tau) = lam0 + beta tau), by variable projection on (lam0, beta) with the
+    noise of ``fit``. A falling growth rate, Re beta < 0 by ``n_sigma`` standard deviations,
+    means the piece is not one exponential spiral: its single-exponential (alpha, omega) is
+    then biased low (the spiral levels off within the window, e.g. the shipped speed survey's
+    3500 and 3600 rpm runs, whose heat ratio falls from 1.7 to 1.0 within 35 min).
+
+    Returns None (no significant saturation) or (lam0, lam0_std, beta, beta_std).
+    """
+    from scipy.optimize import least_squares
+
+    tau = ts - ts[0]
+    ok = np.isfinite(Zs)
+    sig = np.where(np.asarray(fit.sigma_um) > 0, fit.sigma_um, 1.0)
+    ts_scale = max(float(tau[-1]), 1.0)
+
+    def resid(x):
+        lam0, beta = complex(x[0], x[1]) / ts_scale, complex(x[2], x[3]) / ts_scale**2
+        with np.errstate(over="ignore", invalid="ignore"):
+            g = np.exp(lam0 * tau + 0.5 * beta * tau**2)
+        out = []
+        for j in range(Zs.shape[1]):
+            m = ok[:, j]
+            A = np.column_stack([np.ones(int(m.sum())), g[m]])
+            coef = np.linalg.lstsq(A, Zs[m, j], rcond=None)[0]
+            r = (Zs[m, j] - A @ coef) / sig[j]
+            out += [r.real, r.imag]
+        r = np.concatenate(out)
+        return np.where(np.isfinite(r), r, 1e6)
+
+    x0 = np.array([fit.alpha_per_s * ts_scale, fit.omega_rad_s * ts_scale, 0.0, 0.0])
+    try:
+        r0 = resid(x0)
+        sol = least_squares(resid, x0, method="lm", xtol=1e-10, ftol=1e-10, max_nfev=400)
+        dof = max(sol.fun.size - 4 - 4 * Zs.shape[1], 1)
+        s2 = max(float(sol.fun @ sol.fun) / dof, 1.0)
+        cov = np.linalg.pinv(sol.jac.T @ sol.jac) * s2
+    except (ValueError, np.linalg.LinAlgError):
+        return None
+    std = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    beta, beta_std = sol.x[2] / ts_scale**2, std[2] / ts_scale**2
+    gain = float(r0 @ r0 - sol.fun @ sol.fun) / s2  # chi^2 improvement of the two extra parameters
+    if not (beta < -n_sigma * beta_std and gain > n_sigma**2):
+        return None
+    lam0 = complex(sol.x[0], sol.x[1]) / ts_scale
+    return lam0, complex(std[0], std[1]) / ts_scale, complex(beta, sol.x[3] / ts_scale**2), beta_std
 
 
 def _observation(fit, rpm, t0, t1, probes, growth=None, heat=True, label=""):
@@ -293,7 +345,27 @@ def observations_from_recording(rec, *, min_segment_s=1200.0, min_turns=0.25, si
                                   "period_early_min": 2 * math.pi / abs(fe.omega_rad_s) / 60,
                                   "period_late_min": per_l / 60})
                 done = True
-        if not done:
+        sat = None
+        if not done and fit.alpha_per_s is not None:
+            on = ts >= t_on
+            sat = _saturation_within(ts[on], Zs[on], fit) if on.sum() >= 20 else None
+        if not done and sat is not None:
+            # one window, growth falling within it: the onset eigenvalue lam0 is the nearest to
+            # the linear heat input; its error is at least the difference to the plain fit
+            # (the drift model is only a first-order description); labelled saturating, so the
+            # diagnosis keeps q from it and bounds the linear heat input from below only
+            lam0, lam_std, beta, _ = sat
+            d = abs(lam0 - complex(fit.alpha_per_s, fit.omega_rad_s))
+            o = _observation(fit, pc["rpm"], t_on, float(ts[-1]), pr, growth="saturating", label=label)
+            o = replace(o, alpha_per_s=float(lam0.real), omega_rad_s=float(lam0.imag),
+                        alpha_std=float(max(lam_std.real, d, o.alpha_std)),
+                        omega_std=float(max(lam_std.imag, d, o.omega_std)))
+            obs.append(o)
+            row.update(status=f"spiral, {o.direction}, growing then saturating within the piece (growth rate "
+                              f"{lam0.real:+.2e} 1/s at the onset, falling {-beta.real:.2e} 1/s^2), {turns:.2f} turns",
+                       used=True, saturation={"alpha_onset": lam0.real, "omega_onset": lam0.imag,
+                                              "alpha_drift": beta.real, "omega_drift": beta.imag})
+        elif not done:
             obs.append(_observation(fit, pc["rpm"], t_on, float(ts[-1]), pr, label=label))
             o = obs[-1]
             row.update(status=f"spiral, {o.direction}, {o.growth_label.replace('_', ' ')}, {turns:.2f} turns"

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from .candidates import NONE, Candidate, DiagnosisSettings, _finite, describe_location
+from .candidates import NONE, Candidate, DiagnosisSettings, _finite, describe_location, family_label
 
 
 @dataclass(frozen=True)
@@ -71,7 +71,7 @@ class CandidateResult:
 
     @property
     def label(self) -> str:
-        return NONE if self.candidate is None else self.candidate.key
+        return NONE if self.candidate is None else self.candidate.label
 
     @property
     def mechanism(self) -> str | None:
@@ -197,12 +197,15 @@ class Diagnosis:
             "identifiable": self.identifiable,
             "reason": self.reason,
             "answer": None if self.answer is None else {
-                "family": self.answer[0], "kind": describe_location(self.answer[0].split("+")),
+                "family": self.answer[0], "family_label": family_label(self.answer[0], self.answer[1]),
+                "member": self.winner.label, "member_probability": float(self.winner.probability),
+                "kind": describe_location(self.answer[0].split("+")),
                 "hotspots": list(self.winner.hotspots), "mechanism": self.answer[1],
                 "probability": self.answer[2],
                 "direction": self.summary.direction if self.summary is not None else None,
             },
-            "families": [{"family": f, "mechanism": m, "probability": float(p)} for f, m, p in self.families],
+            "families": [{"family": f, "label": family_label(f, m) if m else f, "mechanism": m, "probability": float(p)}
+                         for f, m, p in self.families],
             "ranking": [r.to_dict() for r in self.ranking],
             "observations": [o.to_dict() for o in self.observations],
             "used_segments": list(self.used),

@@ -201,6 +201,9 @@ def summarize_winner(system, winner: CandidateResult, obs, family: str, *, opera
             "period_min": 2 * math.pi / abs(o.omega_rad_s) / 60 if o.omega_rad_s else None,
             "h": _finite(hseg), "h_star": hst,
             "margin": (hst / hseg) if (hst and hseg) else None,
+            # what the candidate's own h vs h* says (the observed label may disagree: evidence
+            # "growth vs h*")
+            "model_growth": None if not hseg else ("growing" if hst and hseg > hst else "decaying"),
         })
     direction = max(spir, key=lambda o: o.t_end - o.t_start).direction
     if ranges:
@@ -216,7 +219,13 @@ def summarize_winner(system, winner: CandidateResult, obs, family: str, *, opera
     else:
         where = f"stable at every speed {allspeeds[0]:.0f}-{allspeeds[-1]:.0f} rpm"
     kind = describe_location(family.split("+"))
-    label = f"{family} (the {kind})" if kind else family
+    if "+" not in family:
+        label = f"{family} (the {kind})" if kind else family
+    elif len(c.hotspots) > 1:  # a family verdict: say which member explains the data
+        label = f"{family} together" + (f" (the {kind})" if kind else "")
+    else:
+        label = f"{c.hotspots[0]} alone (" + (f"the {describe_location(c.hotspots)}, " if kind else "") + \
+            f"family {family})"
     sentence = f"{label}, heat input proportional to {c.mechanism}, {direction}, {where}"
     return WinnerSummary(
         family=family, hotspots=c.hotspots, mechanism=c.mechanism, direction=direction, q=q, p=p,
