@@ -315,6 +315,147 @@ def metrics(rows):
     }
 
 
+# --------------------------------------------------------------------------- speed (issue 16)
+
+_SURVEY_TOML = """
+[scenario]
+name = "bench_survey"
+description = "one slip ring, velocity heat input, three speeds with brush runs and straight returns"
+machine = "tg450"
+start = "2021-06-14T08:00:00+00:00"
+duration = "12 h"
+seed = 16
+[sampling]
+interval_s = 20
+jitter_s = 2
+[storage]
+deadband_um_pp = 1.0
+deadband_deg = 1.0
+heartbeat_s = 180
+[[unbalance]]
+z = 6.0
+me_kg_m = 0.05
+angle_deg = 0
+[unbalance_target]
+hotspot = "SR1"
+orbit_um_pp = 20.0
+speed_rpm = 3600
+[probes]
+names = ["DE X", "DE Y", "NDE X", "NDE Y", "END X", "END Y"]
+noise_um_pp = 0.5
+noise_deg = 0.5
+[[hotspot]]
+name = "SR1"
+mechanism = "velocity"
+q_period_s = 3600
+h = 1.75
+h_speed_rpm = 3600
+active = false
+[[schedule]]
+t = 0
+speed_rpm = 3200
+[[schedule]]
+t = "290 min"
+speed_rpm = 3500
+ramp_s = 300
+[[schedule]]
+t = "520 min"
+speed_rpm = 3600
+ramp_s = 300
+[[event]]
+t = "30 min"
+kind = "brushes_in"
+[[event]]
+t = "150 min"
+kind = "brushes_out"
+[[event]]
+t = "315 min"
+kind = "brushes_in"
+[[event]]
+t = "350 min"
+kind = "brushes_out"
+[[event]]
+t = "545 min"
+kind = "brushes_in"
+[[event]]
+t = "580 min"
+kind = "brushes_out"
+"""
+
+
+def _timed(cmd, repeat):
+    """Best-of-``repeat`` wall and the CPU (user + system) of that run of a child process, s."""
+    import resource
+    import subprocess
+
+    best = None
+    env = dict(os.environ, CI="true", OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
+    for _ in range(repeat):
+        r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        t0 = time.perf_counter()
+        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+        wall = time.perf_counter() - t0
+        r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
+        if best is None or wall < best[0]:
+            best = (wall, cpu)
+    return best
+
+
+def speed(repeat=3):
+    """Wall and CPU of ``spiralwatch diagnose`` on recordings of three speed segments.
+
+    Recordings: the shipped speed survey (if present) and one simulated here (one slip ring,
+    velocity heat input, 3200/3500/3600 rpm). Baseline in the same run: the command line's
+    start-up alone (``spiralwatch --help``: Python, numpy, scipy, the model imports), so the
+    ratio shows how much the diagnosis adds to it. Also the in-process stages (read,
+    observations, diagnose without and with the winner summary) of one run.
+    """
+    if "tg450" not in model.available_machines():
+        return None
+    exe = [sys.executable, "-m", "monitor.cli"]
+    recs = []
+    shipped = ROOT / "recordings" / "speed_survey.mcap"
+    if shipped.exists():
+        recs.append(("recordings/speed_survey.mcap", shipped))
+    tmp = Path(tempfile.mkdtemp(prefix="bench_diag_"))
+    (tmp / "survey.toml").write_text(_SURVEY_TOML)
+    _timed(exe + ["simulate", str(tmp / "survey.toml"), "-o", str(tmp / "survey.mcap")], 1)
+    recs.append(("simulated 3-speed, one slip ring", tmp / "survey.mcap"))
+    base = _timed(exe + ["--help"], repeat)
+    rows = []
+    from monitor.diagnosis.observe import observations_from_recording
+    from monitor.io.csvfile import read_any
+
+    system = model.load_machine("tg450")
+    for name, path in recs:
+        wall, cpu = _timed(exe + ["diagnose", str(path), "--machine", "tg450", "--json"], repeat)
+        t0 = time.perf_counter()
+        rec = read_any(path)
+        t1 = time.perf_counter()
+        obs, _rows, _ = observations_from_recording(rec)
+        t2 = time.perf_counter()
+        diagnose(system, obs, summarize=False)
+        t3 = time.perf_counter()
+        d = diagnose(system, obs)
+        t4 = time.perf_counter()
+        rows.append({"recording": name, "wall_s": wall, "cpu_s": cpu, "ratio_to_startup": wall / base[0],
+                     "read_s": t1 - t0, "observe_s": t2 - t1, "diagnose_s": t3 - t2, "diagnose_summary_s": t4 - t3,
+                     "answer": None if d.answer is None else f"{d.answer[0]} / {d.answer[1]}"})
+    return {"startup_wall_s": base[0], "startup_cpu_s": base[1], "repeat": repeat, "rows": rows, "target_wall_s": 2.0}
+
+
+def _print_speed(sp):
+    print(f"diagnose speed (best of {sp['repeat']} runs; baseline: CLI start-up 'spiralwatch --help' "
+          f"{sp['startup_wall_s']:.2f} s wall, {sp['startup_cpu_s']:.2f} s CPU; target <= {sp['target_wall_s']:g} s wall)")
+    print("| recording | wall (s) | CPU (s) | wall / start-up | read | observe | diagnose | + summary | answer |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for r in sp["rows"]:
+        print(f"| {r['recording']} | {r['wall_s']:.2f} | {r['cpu_s']:.2f} | {r['ratio_to_startup']:.2f} | "
+              f"{r['read_s']:.2f} | {r['observe_s']:.2f} | {r['diagnose_s']:.2f} | {r['diagnose_summary_s']:.2f} | "
+              f"{r['answer']} |")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--cases", type=int, default=300)
@@ -322,14 +463,20 @@ def main(argv=None):
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--verbose", action="store_true")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--no-speed", action="store_true", help="skip the diagnose timing on 3-speed recordings")
+    ap.add_argument("--repeat", type=int, default=3, help="timing runs per recording (best is reported)")
     a = ap.parse_args(argv)
+    sp = None if a.no_speed else speed(a.repeat)
     rows, elapsed = run(a.cases, a.seed, verbose=a.verbose and not a.json)
     m = metrics(rows)
     m["seconds"] = elapsed
     m["machines"] = available_machines()
+    m["speed"] = sp
     if a.json:
         print(json.dumps(m))
         return 0
+    if sp is not None:
+        _print_speed(sp)
     print(f"diagnosis benchmark: {m['cases']} cases on {', '.join(m['machines'])} ({elapsed:.0f} s)")
     print(f"  top-1 (>= 1 turn at >= 2 speeds): {m['top1_rich']:.3f} of {m['n_rich']}  (target >= 0.90)")
     if m["calibration_p90"] is not None:

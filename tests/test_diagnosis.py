@@ -256,7 +256,7 @@ def test_cli_diagnose_recording(tmp_path):
         rc = main(["diagnose", str(rec), "--machine", "compressor_seal", "--json"])
     assert rc == 0
     d = json.loads(buf.getvalue())
-    assert d["schema"] == "spiralwatch.diagnose/1"
+    assert d["schema"] == "spiralwatch.diagnose/2"
     ans = d["diagnosis"]["answer"]
     assert d["identifiable"] and ans["mechanism"] == "displacement" and ans["direction"] == "backward"
 

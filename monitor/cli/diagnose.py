@@ -143,7 +143,7 @@ def cmd_diagnose(args) -> int:
         warnings.append("--uncertainty: no spiral observation to diagnose")
         warn(warnings[-1])
     if args.json:
-        emit_json("spiralwatch.diagnose/1", {
+        emit_json("spiralwatch.diagnose/2", {
             "recording": str(args.recording),
             "machine": system.name,
             "source": str(system.source),
@@ -235,6 +235,23 @@ def _text_report(args, system, rows, diag, verdict, wi, t_ref) -> str:
             out.append(f"  governing rotor mode at {s.operating_speed_rpm:.0f} rpm: {gm['frequency_hz']:.2f} Hz "
                        f"({gm['frequency_cpm']:.0f} cpm), {gm['orientation']}, damping {100 * gm['damping_ratio']:.1f} %, "
                        f"{gm['whirl']} whirl ({100 * gm['share']:.0f} % of the loop)")
+    sat = diag.saturation
+    if sat is not None:
+        out.append("")
+        out.append(f"limit circle ({sat.law_kind} saturation law assumed, h = h0 f(s / s_sat)): {sat.status}")
+        if sat.status == "identified":
+            k = model.MECHANISMS[sat.mechanism]
+            op = s.operating_speed_rpm if s is not None else sat.reference_speed_rpm
+            at_op = (f" ({sat.h0 * (op / sat.reference_speed_rpm) ** (k + 1):.3g} at {op:.0f} rpm, h ~ W^{k + 1})"
+                     if abs(op - sat.reference_speed_rpm) > 1 else "")
+            out.append(f"  h0 = {sat.h0:.3g} (x/{sat.h0_factor:.3g}, 1 sigma) at {sat.reference_speed_rpm:.0f} rpm{at_op}, "
+                       f"s_sat = {sat.s_sat_um_pp:.3g} um pp (x/{sat.s_sat_factor:.3g}) at the hot spots, "
+                       f"q = {sat.q_per_s:.3g} 1/s")
+            for pr, rpm, r_pred, orb in zip(sat.probes, sat.speeds_rpm, sat.predicted_radius_um_pp, sat.orbit_um_pp):
+                out.append(f"  {rpm:.0f} rpm: predicted circle radius at {pr} {r_pred:.3g} um pp "
+                           f"(hot-spot orbit {orb:.3g} um pp)")
+        else:
+            out.append(f"  {sat.message}")
     if wi is not None:
         d = wi.to_dict()
         out.append("")

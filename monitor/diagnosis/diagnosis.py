@@ -50,7 +50,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from spiralwatch_errors import ModelError, SolverError
+from spiralwatch_errors import ModelError, SolverError, SpiralwatchError
 
 from .candidates import (
     GROWTH_LABELS, NONE, RPM, Candidate, DiagnosisError, DiagnosisSettings, SegmentObservation, candidates,
@@ -259,7 +259,17 @@ def diagnose(
                                        chart_speeds_rpm=chart_speeds_rpm)
         except (SolverError, ModelError) as err:
             notes.append(f"winner summary failed: {err}")
+    saturation = None
+    if identifiable and winner is not None and any(o.growth_label == "limit_circle" for o in obs):
+        # a limit circle: h0 (small-amplitude heat ratio) and s_sat with the winner's model
+        from .limitfit import saturation_from_observations
+
+        try:
+            saturation = saturation_from_observations(system, obs, winner.mechanism, winner.hotspots)
+        except SpiralwatchError as err:
+            notes.append(f"limit circle: h0 and s_sat not estimated: {err}")
     return Diagnosis(
+        saturation=saturation,
         machine=system.name, observations=obs_all, used=used, ranking=tuple(ranked), families=families,
         identifiable=bool(identifiable), reason=reason, winner=winner if identifiable else None,
         winner_family=top_f if identifiable else None, winner_probability=top_p if identifiable else None,

@@ -72,6 +72,9 @@ class LimitObservation:
     period_s: float
     direction: str | None = None
     growth_per_s: float | None = None
+    radius_std_um_pp: float | None = None
+    period_std_s: float | None = None
+    growth_std_per_s: float | None = None
 
     def __post_init__(self):
         for key, lo in (("speed_rpm", 0.0), ("radius_um_pp", 0.0), ("period_s", 0.0)):
@@ -82,6 +85,10 @@ class LimitObservation:
         if self.direction not in (None, "forward", "backward"):
             raise LimitFitError(f"limit circle at probe {self.probe!r}: direction={self.direction!r} must be "
                                 "'forward', 'backward' or None")
+        for key in ("radius_std_um_pp", "period_std_s", "growth_std_per_s"):
+            v = getattr(self, key)
+            if v is not None and (isinstance(v, bool) or not math.isfinite(v) or v < 0):
+                raise LimitFitError(f"limit circle at probe {self.probe!r}: {key}={v!r} must be finite and >= 0")
         g = self.growth_per_s
         if g is not None and (isinstance(g, bool) or not math.isfinite(g) or g <= 0):
             raise LimitFitError(f"limit circle at probe {self.probe!r}: growth_per_s={g!r} 1/s must be finite and > 0 "
@@ -141,6 +148,11 @@ class SaturationFit:
     predicted_radius_um_pp: np.ndarray = field(default_factory=lambda: np.zeros(0))
     predicted_period_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
     diagnostics: dict = field(default_factory=dict)
+    h0_factor: float = math.nan      # 1-sigma multiplicative uncertainty (x/) of h0 (identified only)
+    s_sat_factor: float = math.nan   # the same for s_sat
+    q_factor: float = math.nan
+    probes: tuple = ()               # probe of each observation (the predicted radii are at these)
+    speeds_rpm: tuple = ()
 
     @property
     def law(self) -> SaturationLaw | None:
@@ -155,6 +167,8 @@ class SaturationFit:
             "status": self.status, "message": self.message, "mechanism": self.mechanism, "law": self.law_kind,
             "hotspots": list(self.hotspots), "reference_speed_rpm": self.reference_speed_rpm,
             "h0": f(self.h0), "s_sat_um_pp": f(self.s_sat_um_pp), "q_per_s": f(self.q_per_s),
+            "h0_factor": f(self.h0_factor), "s_sat_factor": f(self.s_sat_factor), "q_factor": f(self.q_factor),
+            "probes": list(self.probes), "speeds_rpm": [float(v) for v in self.speeds_rpm],
             "q_each": [f(v) for v in self.q_each], "h_star": [f(v) for v in self.h_star],
             "orbit_um_pp": [f(v) for v in self.orbit_um_pp],
             "family": [{"s_sat_um_pp": f(a), "h0": f(b)} for a, b in zip(self.family_s_sat_um_pp, self.family_h0)],
@@ -187,6 +201,36 @@ def _q_from_period(system, W, names, mechanism, period_s, q0=1e-3):
             return q_new, h, om, ratio
         q = q_new
     return q, h, om, ratio
+
+
+# model errors added in quadrature to the measured ones (relative): the radius of the rotating
+# part at a probe (the pattern test's 10 %), the period and the growth rate (the 3 % eigenvalue
+# model error of the diagnosis)
+RADIUS_MODEL_ERROR = 0.10
+PERIOD_MODEL_ERROR = 0.03
+GROWTH_MODEL_ERROR = 0.03
+
+
+def _factors(J, obs, growth):
+    """1-sigma multiplicative factors of (h0, s_sat, q) from the residual Jacobian in logs.
+
+    Residual order as in fit_saturation: (ln R, ln T) per circle, then the relative growth
+    errors. Weights: measured relative errors (``*_std`` of the observations) and the model
+    errors above in quadrature; cov(x) = (J^T S^-1 J)^-1 in x = (ln h0, ln s_sat, ln q).
+    """
+    sd = []
+    for o in obs:
+        rr = (o.radius_std_um_pp or 0.0) / o.radius_um_pp
+        rt = (o.period_std_s or 0.0) / o.period_s
+        sd += [math.hypot(rr, RADIUS_MODEL_ERROR), math.hypot(rt, PERIOD_MODEL_ERROR)]
+    for i, g in growth:
+        sd.append(math.hypot((obs[i].growth_std_per_s or 0.0) / g, GROWTH_MODEL_ERROR))
+    Jw = J / np.array(sd)[:, None]
+    try:
+        cov = np.linalg.pinv(Jw.T @ Jw)
+    except np.linalg.LinAlgError:
+        return np.full(3, math.nan)
+    return np.exp(np.sqrt(np.maximum(np.diag(cov), 0.0)))
 
 
 def _family(law_kind, s, h_star, n=25):
@@ -233,7 +277,8 @@ def fit_saturation(system, observations, mechanism: str, *, hotspots=None, law: 
                                 f"(have: {', '.join(probes) or 'none'})")
     W = np.array([o.speed_rpm * RPM for o in obs])
     W_ref = W[0]
-    common = dict(mechanism=mechanism, law_kind=law, hotspots=tuple(names), reference_speed_rpm=float(obs[0].speed_rpm))
+    common = dict(mechanism=mechanism, law_kind=law, hotspots=tuple(names), reference_speed_rpm=float(obs[0].speed_rpm),
+                  probes=tuple(o.probe for o in obs), speeds_rpm=tuple(float(o.speed_rpm) for o in obs))
     q_each, h_star, orbit, omega = [], [], [], []
     for o, w in zip(obs, W):
         q, h, om, ratio = _q_from_period(system, w, names, mechanism, o.period_s)
@@ -280,14 +325,18 @@ def fit_saturation(system, observations, mechanism: str, *, hotspots=None, law: 
         out += [(qq * (h0 * scale[i] / h_star[i] - 1.0) - g) / g for i, g in growth]
         return np.array(out)
 
+    cycles = []  # the limit cycles of the last exact() evaluation (the prediction at the estimate)
+
     def exact(x):
         """model.limit.limit_cycle and the exact thermal growth rate."""
         h0, s_sat, qq = (math.exp(v) for v in x)
         out = []
+        cycles.clear()
         for o, w, sc in zip(obs, W, scale):
-            lc = limit_cycle(system, w, mechanism, h0 * sc, SaturationLaw(law, s_sat), q=qq, hotspots=names, tol=1e-10)
+            lc = limit_cycle(system, w, mechanism, h0 * sc, SaturationLaw(law, s_sat), q=qq, hotspots=names, tol=1e-8)
             if not lc.exists:
                 raise _NoCycle(f"{o.speed_rpm:g} rpm: {lc.message}")
+            cycles.append(lc)
             out += [math.log(lc.radius(o.probe) / o.radius_um_pp), math.log(lc.period_s / o.period_s)]
         for i, g in growth:
             inputs = shared_heat_ratio(system, W[i], mechanism, h0 * scale[i], qq, names)
@@ -301,6 +350,8 @@ def fit_saturation(system, observations, mechanism: str, *, hotspots=None, law: 
                         xtol=1e-12, ftol=1e-12)
     # Gauss-Newton on the exact residuals with the Jacobian of the approximate ones (they differ
     # by O(q / W) and by the unequal orbits of the hot spots: a smooth, nearly constant offset)
+    # (stops when the next step is below 1e-5 in the logs: the estimate is then the point just
+    # evaluated, whose cycles are the prediction; the measurement errors are percent-level)
     x = st1.x.copy()
     steps = 0
     try:
@@ -308,22 +359,23 @@ def fit_saturation(system, observations, mechanism: str, *, hotspots=None, law: 
             r = exact(x)
             J = least_squares(approx, x, max_nfev=1).jac
             dx = np.linalg.lstsq(J, -r, rcond=None)[0]
-            x = x + dx
-            if float(np.max(np.abs(dx))) < 1e-7:
+            if float(np.max(np.abs(dx))) < 1e-5:
                 break
+            x = x + dx
+        else:
+            exact(x)
     except _NoCycle as err:
         return SaturationFit(status="inconsistent", message=f"{mechanism} at {', '.join(names)}: no parameters make "
                              f"these limit circles ({err})", h0=math.nan, s_sat_um_pp=math.nan, q_per_s=q,
                              diagnostics=diag, **common, **arrays)
-    J = least_squares(approx, x, max_nfev=1).jac[:, :2]
+    J_all = least_squares(approx, x, max_nfev=1).jac
+    J = J_all[:, :2]
     cond = float(np.linalg.cond(J)) if np.all(np.isfinite(J)) else math.inf
+    factors = _factors(J_all, obs, growth)
     diag.update({"gauss_newton_steps": steps, "approx_nfev": int(st1.nfev), "jacobian_condition": cond})
     h0, s_sat, q = (float(v) for v in np.exp(x))
-    pred_r, pred_t = [], []
-    for o, w, sc in zip(obs, W, scale):
-        lc = limit_cycle(system, w, mechanism, h0 * sc, SaturationLaw(law, s_sat), q=q, hotspots=names)
-        pred_r.append(lc.radius(o.probe)), pred_t.append(lc.period_s)
-    pred_r, pred_t = np.array(pred_r), np.array(pred_t)
+    pred_r = np.array([lc.radius(o.probe) for lc, o in zip(cycles, obs)])
+    pred_t = np.array([lc.period_s for lc in cycles])
     rms = float(np.sqrt(np.mean(np.log(pred_r / R) ** 2)))
     diag.update({"radius_rms_log_error": rms, "period_rms_log_error": float(np.sqrt(np.mean(np.log(pred_t / T) ** 2)))})
     if not np.isfinite(cond) or cond > 1e8:
@@ -333,7 +385,51 @@ def fit_saturation(system, observations, mechanism: str, *, hotspots=None, law: 
         status = "identified"
         msg = (f"{mechanism} at {', '.join(names)}: h0 = {h0:.4g} at {obs[0].speed_rpm:g} rpm, s_sat = {s_sat:.4g} "
                f"um pp ({law} law), q = {q:.3g} 1/s; radii reproduced to {100 * rms:.2g} % rms")
-    return SaturationFit(status=status, message=msg, h0=h0 if status == "identified" else math.nan,
-                         s_sat_um_pp=s_sat if status == "identified" else math.nan, q_per_s=q,
+    if status == "identified" and np.all(np.isfinite(factors)):
+        msg += f"; 1-sigma factors h0 x/{factors[0]:.3g}, s_sat x/{factors[1]:.3g}"
+    ok = status == "identified"
+    return SaturationFit(status=status, message=msg, h0=h0 if ok else math.nan,
+                         s_sat_um_pp=s_sat if ok else math.nan, q_per_s=q,
+                         h0_factor=factors[0] if ok else math.nan, s_sat_factor=factors[1] if ok else math.nan,
+                         q_factor=factors[2] if ok else math.nan,
                          predicted_radius_um_pp=pred_r, predicted_period_s=pred_t, diagnostics=diag,
                          **common, **arrays)
+
+
+def saturation_from_observations(system, observations, mechanism: str, hotspots, *, law: str = "rational"):
+    """h0 and s_sat of a diagnosed candidate from the limit circles among its observations.
+
+    Every heat-on :class:`~monitor.diagnosis.candidates.SegmentObservation` labelled
+    ``limit_circle`` becomes a :class:`LimitObservation` at its largest probe known to the
+    model: radius 2 |b_j| um pp (b is the 0-peak phasor of the rotating part, THEORY.md
+    section 7) with 2 b_std_j, period 2 pi / |omega| with its error from omega_std, the
+    direction; the growth rate of a growing observation at the same speed that ends before
+    the circle (the early part of the same spiral) is attached to it. Returns None when
+    there is no limit circle, else :func:`fit_saturation`'s result (the law is assumed:
+    the data do not tell the rational from the tanh law).
+    """
+    known = {p.name for p in system.probes}
+    lobs, used_growth = [], set()
+    for o in observations:
+        if not o.heat_input or o.growth_label != "limit_circle" or not o.omega_rad_s:
+            continue
+        js = [j for j, p in enumerate(o.probes) if p in known]
+        if not js:
+            continue
+        j = max(js, key=lambda i: abs(o.b[i]))
+        per = 2 * math.pi / abs(o.omega_rad_s)
+        early = [e for e in observations if e.heat_input and e.growth_label == "growing" and e.alpha_per_s > 0
+                 and abs(e.speed_rpm - o.speed_rpm) < 1e-6 and e.t_end <= o.t_start + 1e-6
+                 and round(e.speed_rpm, 6) not in used_growth]
+        g = max(early, key=lambda e: e.t_end) if early else None
+        if g is not None:
+            used_growth.add(round(g.speed_rpm, 6))
+        lobs.append(LimitObservation(
+            speed_rpm=float(o.speed_rpm), probe=o.probes[j], radius_um_pp=2 * abs(o.b[j]), period_s=per,
+            direction=o.direction if o.direction in ("forward", "backward") else None,
+            growth_per_s=float(g.alpha_per_s) if g is not None else None,
+            radius_std_um_pp=2 * float(o.b_std[j]), period_std_s=per * o.omega_std / abs(o.omega_rad_s),
+            growth_std_per_s=float(g.alpha_std) if g is not None else None))
+    if not lobs:
+        return None
+    return fit_saturation(system, lobs, mechanism, hotspots=list(hotspots), law=law)

@@ -318,7 +318,9 @@ def observations_from_recording(rec, *, min_segment_s=1200.0, min_turns=0.25, si
         done = False
         if turns >= 0.9 and span >= 2 * min_segment_s:
             w_e = min(max(0.6 * period, min_segment_s), 0.5 * span)
-            w_l = min(max(0.75 * period, min_segment_s), 0.5 * span)
+            # a whole turn: the unbalance response deforms a limit circle (the orbit, hence the heat
+            # input, varies around it), which a part of a turn would read as growth or decay
+            w_l = min(max(1.0 * period, min_segment_s), 0.5 * span)
             e_sel = (ts >= t_on) & (ts <= t_on + w_e)
             l_sel = ts >= ts[-1] - w_l
             try:

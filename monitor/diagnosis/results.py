@@ -183,6 +183,7 @@ class Diagnosis:
     summary: WinnerSummary | None
     notes: tuple = ()
     settings: DiagnosisSettings = field(default_factory=DiagnosisSettings)
+    saturation: object = None    # monitor.diagnosis.limitfit.SaturationFit from limit circles, or None
 
     @property
     def answer(self):
@@ -211,6 +212,7 @@ class Diagnosis:
             "used_segments": list(self.used),
             "winner": None if self.summary is None else self.summary.to_dict(),
             "notes": list(self.notes),
+            "saturation": None if self.saturation is None else self.saturation.to_dict(),
         }
 
 

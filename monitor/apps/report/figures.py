@@ -55,6 +55,7 @@ ALARM_STYLE = {  # kind -> (marker, colour, label)
 EVENT_COLOURS = {"brushes_in": "#c62828", "brushes_out": "#1565c0", "heat_ratio": "#6a1b9a", "load": "#00838f",
                  "field_current": "#00838f", "operator": "#616161", "speed": "#9e9e9e"}
 FIT_COLOUR = "#111111"
+LIMIT_COLOUR = "#7b1fa2"  # predicted limit circle
 PIECE_SPIRAL = "#ad1457"
 CMAP = "viridis"
 
@@ -137,7 +138,7 @@ def _clock(t) -> str:
 
 
 def polar_plots(probes, t, Z, in_piece, fits, events, t_ref, *, ncols=2, angles=None, orientation="bently",
-                fig=None):
+                circles=(), fig=None):
     """One polar plot per probe: measured 1x vectors, fitted spirals, start/end, events.
 
     Parameters
@@ -153,6 +154,9 @@ def polar_plots(probes, t, Z, in_piece, fits, events, t_ref, *, ncols=2, angles=
     orientation : {"bently", "fixed"}
         :mod:`monitor.sinks.polar`: Bently (0 deg lag at the probe, lag drawn against
         rotation) or fixed (0 deg on +x, lag clockwise). Radius: amplitude, um pp.
+    circles : sequence of dict, optional
+        Predicted limit circles (``report._limit_circles``): ``radius`` {probe: um pp} and
+        ``centre`` {probe: phasor, um 0-peak}; drawn dashed where the probe has one.
     fig : matplotlib Figure, optional
         Draw into this figure (its axes are added); default: a new figure.
 
@@ -212,6 +216,12 @@ def polar_plots(probes, t, Z, in_piece, fits, events, t_ref, *, ncols=2, angles=
                 ax.annotate(f["label"], (zf[-1].real, zf[-1].imag), xytext=(5, 5), textcoords="offset points",
                             fontsize=7, color=FIT_COLOUR, zorder=6,
                             bbox={"boxstyle": "round,pad=0.12", "fc": "white", "ec": "none", "alpha": 0.8})
+            for c in circles:
+                if name in c["radius"]:
+                    cz = rot * c["centre"][name]  # plotted centre, um pp like the vectors
+                    th = np.linspace(0.0, 2 * np.pi, 181)
+                    ring = cz + c["radius"][name] * np.exp(1j * th)
+                    ax.plot(ring.real, ring.imag, ls=(0, (4, 2)), lw=1.4, color=LIMIT_COLOUR, zorder=3)
             for e in heat_ev:
                 i = int(np.argmin(np.abs(t[ok] - e.t))) if zo.size else None
                 if i is None or abs(t[ok][i] - e.t) > 900:
@@ -232,6 +242,9 @@ def polar_plots(probes, t, Z, in_piece, fits, events, t_ref, *, ncols=2, angles=
         for kind, lab in (("brushes_in", "heat on"), ("brushes_out", "heat off"), ("heat_ratio", "heat ratio")):
             if any(e.kind == kind for e in heat_ev):
                 handles.append(Line2D([], [], marker="D", ls="none", mfc=EVENT_COLOURS[kind], mec="white", label=lab))
+        if any(c["radius"] for c in circles):
+            handles.append(Line2D([], [], color=LIMIT_COLOUR, lw=1.4, ls=(0, (4, 2)),
+                                  label="predicted limit circle (diagnosis: h0, s_sat)"))
         handles.append(Line2D([], [], marker=".", ls="none", color="#bdbdbd", label="outside steady pieces"))
         fig.legend(handles=handles, loc="outside lower center", ncol=min(len(handles), 4))
         if sc is not None:

@@ -46,7 +46,7 @@ def _fit_curves(obs, t, Z, probes, n_points=240):
         if sel.sum() < 4:
             continue
         tt = np.linspace(o.t_start, o.t_end, n_points)
-        cols, names = [], []
+        cols, names, centres = [], [], {}
         for p in o.probes:
             if p not in probes:
                 continue
@@ -60,9 +60,10 @@ def _fit_curves(obs, t, Z, probes, n_points=240):
             (c, b), *_ = np.linalg.lstsq(A, z[ok], rcond=None)
             cols.append(c + b * np.exp(lam * (tt - o.t_start)))
             names.append(p)
+            centres[p] = complex(c)
         if cols:
             out.append({"t": tt, "Z": np.column_stack(cols), "probes": names, "label": o.label,
-                        "heat_input": o.heat_input, "obs": o})
+                        "heat_input": o.heat_input, "obs": o, "centre": centres})
     return out
 
 
@@ -89,6 +90,7 @@ class _Ctx:
     chart_speeds: np.ndarray | None = None
     whatifs: list = field(default_factory=list)
     whatif_errors: list = field(default_factory=list)
+    limit_circles: list = field(default_factory=list)  # predicted limit circles (figures.polar_plots)
     campbell: object = None
     campbell_error: str = ""
     warnings: list = field(default_factory=list)
@@ -177,6 +179,8 @@ def build_report(recording, machine=None, *, modifications=(), default_whatif=Tr
                 diag_error = str(err)
     ctx = _Ctx(path, rec, system, system.name if system is not None else None, res, obs, rows, t_ref, t, Z, probes,
                speed, diag, diag_error, _fit_curves(obs, t, Z, probes), warnings=warnings, orientation=orientation)
+    if diag is not None and diag.saturation is not None and diag.saturation.status == "identified":
+        ctx.limit_circles = _limit_circles(ctx)
     if system is not None and diag is not None:
         _stage(progress, "stability chart")
         _lead_chart(ctx)
@@ -213,6 +217,41 @@ def render(ctx, progress=None) -> Report:
     doc.seconds = time.perf_counter() - ctx.t_start
     doc.html = doc.html.replace("{SECONDS}", f"{doc.seconds:.0f}")
     return doc
+
+
+def _limit_circles(ctx: _Ctx) -> list:
+    """The limit circle the diagnosis predicts at every probe, centred on the fitted centre.
+
+    For each limit-circle piece: ``model.limit.limit_cycle`` with the diagnosis's h0 (scaled
+    to the piece's speed as W^(k+1)), s_sat and q (docs/limit.md); radius at each probe the
+    model knows (um pp), centre the centre c of that piece's fit (the circle's centre is the
+    unbalance response, which the model does not know). Returns dicts: label, speed_rpm,
+    radius {probe: um pp}, centre {probe: phasor, um 0-peak}.
+    """
+    from model.limit import SaturationLaw, limit_cycle
+    from model.thermal import mechanism_order
+
+    sat = ctx.diag.saturation
+    k = mechanism_order(sat.mechanism)
+    known = {p.name for p in ctx.system.probes}
+    out = []
+    for f in ctx.fits:
+        o = f["obs"]
+        if not o.heat_input or o.growth_label != "limit_circle":
+            continue
+        h0 = sat.h0 * (o.speed_rpm / sat.reference_speed_rpm) ** (k + 1)
+        try:
+            lc = limit_cycle(ctx.system, o.speed_rpm * RPM, sat.mechanism, h0, SaturationLaw(sat.law_kind,
+                             sat.s_sat_um_pp), q=sat.q_per_s, hotspots=list(sat.hotspots))
+        except SpiralwatchError as err:
+            ctx.warnings.append(f"predicted limit circle at {o.speed_rpm:g} rpm: {err}")
+            continue
+        if not lc.exists:
+            continue
+        radius = {p: float(lc.radius(p)) for p in f["probes"] if p in known}
+        out.append({"label": o.label, "speed_rpm": o.speed_rpm, "radius": radius,
+                    "centre": {p: f["centre"][p] for p in radius}})
+    return out
 
 
 def _lead_chart(ctx: _Ctx):

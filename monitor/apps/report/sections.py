@@ -274,6 +274,16 @@ def _sec_data(ctx) -> str:
     return "".join(out)
 
 
+def _limit_caption(ctx) -> str:
+    """Caption sentence for the predicted limit circles ('' without any)."""
+    if not ctx.limit_circles:
+        return ""
+    sat = ctx.diag.saturation
+    return (f" Purple dashed: the limit circle the diagnosis predicts (h0 = {sat.h0:.3g} x/{sat.h0_factor:.2g} at "
+            f"{sat.reference_speed_rpm:.0f} rpm, s_sat = {sat.s_sat_um_pp:.3g} µm pp x/{sat.s_sat_factor:.2g}, "
+            f"{sat.law_kind} law assumed; model.limit), centred on the fitted centre of the piece.")
+
+
 def _sec_vibration(ctx, figs: list) -> str:
     in_piece = np.zeros(ctx.t.size, bool)
     for r in ctx.rows:
@@ -289,11 +299,11 @@ def _sec_vibration(ctx, figs: list) -> str:
         where = ("Bently orientation: 0° lag at each probe's angle (" + ", ".join(f"{p} {a:g}°" for p, a in
                  angles.items()) + "), phase lag drawn against the rotation, i.e. clockwise")
     out = [_img(rp.polar_plots(ctx.probes, ctx.t, ctx.Z, in_piece, ctx.fits, ctx.rec.events, ctx.t_ref,
-                               angles=angles, orientation=ctx.orientation),
+                               angles=angles, orientation=ctx.orientation, circles=ctx.limit_circles),
                 "polar plots",
                 f"Polar plots of the 1x vectors (radius: amplitude in µm pp; {where}), coloured "
                 "by time inside the steady-speed pieces; black: the spiral fitted to each piece. A forward spiral "
-                "turns counter-clockwise, a backward one clockwise.", figs)]
+                "turns counter-clockwise, a backward one clockwise." + _limit_caption(ctx), figs)]
     out.append(_img(rp.trends(ctx.probes, ctx.t, ctx.Z, ctx.speed, ctx.fits, ctx.rec.events, ctx.res.alarms,
                               ctx.t_ref),
                     "trends",
