@@ -67,6 +67,10 @@ class SegmentObservation:
         False for a segment after the heat input stopped (brushes lifted): the bow then
         decays fixed in the rotor, lambda = -q + iW exactly, so the vector returns along a
         straight line and alpha = -q measures the dissipation directly (no turns needed).
+    eig_drift : complex, optional
+        d lambda / dt (1/s^2) of a spiral whose growth falls within the piece (observe.py:
+        lambda = alpha + i omega is then the onset value, the spiral
+        c + b exp(lambda tau + eig_drift tau^2 / 2)); None for a plain spiral.
     """
 
     speed_rpm: float
@@ -84,6 +88,7 @@ class SegmentObservation:
     alpha_omega_corr: float = 0.0
     label: str = ""
     heat_input: bool = True
+    eig_drift: complex | None = None
 
     def __post_init__(self):
         for key in ("speed_rpm", "t_start", "t_end", "alpha_per_s", "omega_rad_s", "turns_observed"):
@@ -128,6 +133,11 @@ class SegmentObservation:
         if r is None or abs(r) >= 1:
             raise DiagnosisError(f"segment observation: alpha_omega_corr={self.alpha_omega_corr!r} must be in (-1, 1)")
         object.__setattr__(self, "alpha_omega_corr", r)
+        if self.eig_drift is not None:
+            d = complex(self.eig_drift)
+            if not (math.isfinite(d.real) and math.isfinite(d.imag)):
+                raise DiagnosisError(f"segment observation: eig_drift={self.eig_drift!r} must be finite")
+            object.__setattr__(self, "eig_drift", d)
 
     @property
     def speed_rad_s(self) -> float:
@@ -169,6 +179,7 @@ class SegmentObservation:
             "b_std": dict(zip(self.probes, self.b_std)),
             "label": self.label,
             "heat_input": self.heat_input,
+            "eig_drift": None if self.eig_drift is None else [self.eig_drift.real, self.eig_drift.imag],
         }
 
 

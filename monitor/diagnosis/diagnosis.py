@@ -260,7 +260,7 @@ def diagnose(
         except (SolverError, ModelError) as err:
             notes.append(f"winner summary failed: {err}")
     saturation = None
-    if identifiable and winner is not None and any(o.growth_label == "limit_circle" for o in obs):
+    if summarize and identifiable and winner is not None and any(o.growth_label == "limit_circle" for o in obs):
         # a limit circle: h0 (small-amplitude heat ratio) and s_sat with the winner's model
         from .limitfit import saturation_from_observations
 

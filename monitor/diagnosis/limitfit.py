@@ -346,8 +346,13 @@ def fit_saturation(system, observations, mechanism: str, *, hotspots=None, law: 
     h0_guess = (1.0 + growth[0][1] / q) * h_star[growth[0][0]] / scale[growth[0][0]] if growth else \
         2.0 * float(np.max(h_star / scale))
     s_guess = orbit[0] / max(shape.inverse_r(min(h_star[0] / (h0_guess * scale[0]), 1.0)), 1e-6)
-    st1 = least_squares(approx, [math.log(h0_guess), math.log(s_guess), math.log(q)], method="trf",
-                        xtol=1e-12, ftol=1e-12)
+    try:
+        st1 = least_squares(approx, [math.log(h0_guess), math.log(s_guess), math.log(q)], method="trf",
+                            xtol=1e-12, ftol=1e-12)
+    except (OverflowError, FloatingPointError, ValueError) as err:
+        return SaturationFit(status="inconsistent", message=f"{mechanism} at {', '.join(names)}: the quasi-static "
+                             f"start of the fit failed ({err})", h0=math.nan, s_sat_um_pp=math.nan, q_per_s=q,
+                             diagnostics=diag, **common, **arrays)
     # Gauss-Newton on the exact residuals with the Jacobian of the approximate ones (they differ
     # by O(q / W) and by the unequal orbits of the hot spots: a smooth, nearly constant offset)
     # (stops when the next step is below 1e-5 in the logs: the estimate is then the point just
@@ -359,12 +364,14 @@ def fit_saturation(system, observations, mechanism: str, *, hotspots=None, law: 
             r = exact(x)
             J = least_squares(approx, x, max_nfev=1).jac
             dx = np.linalg.lstsq(J, -r, rcond=None)[0]
+            if not np.all(np.isfinite(dx)):
+                raise _NoCycle("the Gauss-Newton step is not finite")
             if float(np.max(np.abs(dx))) < 1e-5:
                 break
-            x = x + dx
+            x = x + dx * min(1.0, 2.0 / float(np.max(np.abs(dx))))  # at most a factor e^2 per step
         else:
             exact(x)
-    except _NoCycle as err:
+    except (_NoCycle, SpiralwatchError, OverflowError, FloatingPointError, np.linalg.LinAlgError) as err:
         return SaturationFit(status="inconsistent", message=f"{mechanism} at {', '.join(names)}: no parameters make "
                              f"these limit circles ({err})", h0=math.nan, s_sat_um_pp=math.nan, q_per_s=q,
                              diagnostics=diag, **common, **arrays)

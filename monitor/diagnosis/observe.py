@@ -359,7 +359,7 @@ def observations_from_recording(rec, *, min_segment_s=1200.0, min_turns=0.25, si
             lam0, lam_std, beta, _ = sat
             d = abs(lam0 - complex(fit.alpha_per_s, fit.omega_rad_s))
             o = _observation(fit, pc["rpm"], t_on, float(ts[-1]), pr, growth="saturating", label=label)
-            o = replace(o, alpha_per_s=float(lam0.real), omega_rad_s=float(lam0.imag),
+            o = replace(o, alpha_per_s=float(lam0.real), omega_rad_s=float(lam0.imag), eig_drift=beta,
                         alpha_std=float(max(lam_std.real, d, o.alpha_std)),
                         omega_std=float(max(lam_std.imag, d, o.omega_std)))
             obs.append(o)

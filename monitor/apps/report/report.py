@@ -37,11 +37,17 @@ DEFAULT_WHATIF = {"name": "heat input halved", "heat": {"ratio_factor": 0.5}}
 
 
 def _fit_curves(obs, t, Z, probes, n_points=240):
-    """Model curve c + b exp(lambda tau) of every observation over its time span (lambda
-    fixed at the fitted value, c and b re-solved per probe by linear least squares)."""
+    """Model curve c + b g(tau) of every observation over its time span, g = exp(lambda tau)
+    (times exp(eig_drift tau^2 / 2) for a spiral saturating within its piece), lambda fixed at
+    the fitted value, c and b re-solved per probe by linear least squares."""
     out = []
     for o in obs:
         lam = complex(o.alpha_per_s, o.omega_rad_s)
+        drift = 0.5 * (o.eig_drift or 0.0)
+
+        def g(tau, lam=lam, drift=drift):
+            return np.exp(lam * tau + drift * tau**2)
+
         sel = (t >= o.t_start - 1e-6) & (t <= o.t_end + 1e-6)
         if sel.sum() < 4:
             continue
@@ -56,9 +62,9 @@ def _fit_curves(obs, t, Z, probes, n_points=240):
             if ok.sum() < 4:
                 continue
             tau = t[sel][ok] - o.t_start
-            A = np.column_stack([np.ones(ok.sum()), np.exp(lam * tau)])
+            A = np.column_stack([np.ones(ok.sum()), g(tau)])
             (c, b), *_ = np.linalg.lstsq(A, z[ok], rcond=None)
-            cols.append(c + b * np.exp(lam * (tt - o.t_start)))
+            cols.append(c + b * g(tt - o.t_start))
             names.append(p)
             centres[p] = complex(c)
         if cols:
