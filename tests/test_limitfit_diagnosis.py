@@ -97,3 +97,15 @@ def test_report_draws_the_predicted_limit_circle(recording):
     xy = np.asarray(ln.get_xydata())[:-1]  # the last point closes the ring
     r = np.hypot(xy[:, 0] - xy[:, 0].mean(), xy[:, 1] - xy[:, 1].mean())
     assert np.allclose(r, r[0], rtol=1e-6) and any(abs(r[0] - v) < 1e-6 * v for v in c["radius"].values())
+
+
+def test_report_states_the_limit_circle(recording, tmp_path):
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        assert main(["report", str(recording), "--machine", "tg450", "-o", str(tmp_path / "r.html"), "--no-whatif",
+                     "--campbell-points", "4", "--json"]) == 0
+    d = json.loads(buf.getvalue())
+    lc = [f for f in d["findings"] if f.startswith("Limit circle:")]
+    assert lc and "s_sat = " in lc[0] and "rational law assumed" in lc[0]
+    html = (tmp_path / "r.html").read_text()
+    assert "Purple dashed: the limit circle the diagnosis predicts" in html

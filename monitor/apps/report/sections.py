@@ -180,6 +180,15 @@ def _findings(ctx):
         f.append(f"What-if “{dct['name'] or 'modification'}”{' (default study)' if default else ''}: at rated "
                  f"{dct['rated_speed_rpm']:.0f} rpm the margin h*/h goes from {_f(b['margin_rated'], '.2f')} to "
                  f"{_f(a['margin_rated'], '.2f')}: {verdict} at rated speed.")
+    sat = d.saturation if d is not None else None
+    if sat is not None and sat.status == "identified":
+        f.append(f"Limit circle: the spiral levelled off; with the model the heat input is h0 = {sat.h0:.3g} "
+                 f"(×/÷{sat.h0_factor:.3g}) at {sat.reference_speed_rpm:.0f} rpm at small amplitude, falling as "
+                 f"h0 f(s / s_sat) with the hot-spot orbit s, s_sat = {sat.s_sat_um_pp:.3g} µm pp "
+                 f"(×/÷{sat.s_sat_factor:.3g}; {sat.law_kind} law assumed); the predicted circle is drawn on the "
+                 "polar plots.")
+    elif sat is not None:
+        f.append(f"Limit circle: {sat.message}.")
     fc = ctx.res.final.forecast if ctx.res.final is not None else None
     if fc is not None and _fin(fc.t_s):
         f.append(f"Forecast: {fc.probe} reaches {fc.limit_um_pp:g} µm pp at about {_utc(fc.t_s)}.")
