@@ -317,17 +317,22 @@ def metrics(rows):
 
 # --------------------------------------------------------------------------- speed (issue 16)
 
-_SURVEY_TOML = """
-[scenario]
-name = "bench_survey"
-description = "one slip ring, velocity heat input, three speeds with brush runs and straight returns"
+def tg450_scenario(schedule, events, *, duration="12 h", seed=16, hotspots=("SR1",), h=1.75, saturation_um_pp=None,
+                   unbalance_orbit_um_pp=20.0):
+    """Scenario TOML text on tg450: velocity heat input at ``hotspots`` (h at 3600 rpm, q for a
+    1 h period there, optionally rational saturation), six bearing probes, residual unbalance
+    scaled to ``unbalance_orbit_um_pp`` at SR1; ``schedule`` [(t_min, rpm)], ``events``
+    [(t_min, kind)]. Shared by this benchmark and the tests (tests/test_diagnosis_consistency.py)."""
+    out = [f"""[scenario]
+name = "bench"
 machine = "tg450"
 start = "2021-06-14T08:00:00+00:00"
-duration = "12 h"
-seed = 16
+duration = "{duration}"
+seed = {seed}
 [sampling]
 interval_s = 20
 jitter_s = 2
+truth_interval_s = 60
 [storage]
 deadband_um_pp = 1.0
 deadband_deg = 1.0
@@ -338,49 +343,28 @@ me_kg_m = 0.05
 angle_deg = 0
 [unbalance_target]
 hotspot = "SR1"
-orbit_um_pp = 20.0
+orbit_um_pp = {unbalance_orbit_um_pp}
 speed_rpm = 3600
 [probes]
 names = ["DE X", "DE Y", "NDE X", "NDE Y", "END X", "END Y"]
 noise_um_pp = 0.5
 noise_deg = 0.5
-[[hotspot]]
-name = "SR1"
-mechanism = "velocity"
-q_period_s = 3600
-h = 1.75
-h_speed_rpm = 3600
-active = false
-[[schedule]]
-t = 0
-speed_rpm = 3200
-[[schedule]]
-t = "290 min"
-speed_rpm = 3500
-ramp_s = 300
-[[schedule]]
-t = "520 min"
-speed_rpm = 3600
-ramp_s = 300
-[[event]]
-t = "30 min"
-kind = "brushes_in"
-[[event]]
-t = "150 min"
-kind = "brushes_out"
-[[event]]
-t = "315 min"
-kind = "brushes_in"
-[[event]]
-t = "350 min"
-kind = "brushes_out"
-[[event]]
-t = "545 min"
-kind = "brushes_in"
-[[event]]
-t = "580 min"
-kind = "brushes_out"
-"""
+"""]
+    for n in hotspots:
+        out.append(f'[[hotspot]]\nname = "{n}"\nmechanism = "velocity"\nq_period_s = 3600\nh = {h}\n'
+                   'h_speed_rpm = 3600\nactive = false\n'
+                   + (f'saturation_um_pp = {saturation_um_pp}\nsaturation = "rational"\n' if saturation_um_pp else ""))
+    for k, (t, rpm) in enumerate(schedule):
+        out.append(f'[[schedule]]\nt = "{t} min"\nspeed_rpm = {rpm}\n' + ("ramp_s = 300\n" if k else ""))
+    for t, kind in events:
+        out.append(f'[[event]]\nt = "{t} min"\nkind = "{kind}"\n')
+    return "".join(out)
+
+
+# one slip ring, three speeds: brush runs with straight returns after them
+SURVEY_SCHEDULE = [(0, 3200), (290, 3500), (520, 3600)]
+SURVEY_EVENTS = [(30, "brushes_in"), (150, "brushes_out"), (315, "brushes_in"), (350, "brushes_out"),
+                 (545, "brushes_in"), (580, "brushes_out")]
 
 
 def _timed(cmd, repeat):
@@ -419,7 +403,7 @@ def speed(repeat=3):
     if shipped.exists():
         recs.append(("recordings/speed_survey.mcap", shipped))
     tmp = Path(tempfile.mkdtemp(prefix="bench_diag_"))
-    (tmp / "survey.toml").write_text(_SURVEY_TOML)
+    (tmp / "survey.toml").write_text(tg450_scenario(SURVEY_SCHEDULE, SURVEY_EVENTS))
     _timed(exe + ["simulate", str(tmp / "survey.toml"), "-o", str(tmp / "survey.mcap")], 1)
     recs.append(("simulated 3-speed, one slip ring", tmp / "survey.mcap"))
     base = _timed(exe + ["--help"], repeat)

@@ -5,8 +5,10 @@ so the tests do not depend on the shipped recordings."""
 from __future__ import annotations
 
 import math
+import sys
 import tomllib
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,92 +21,22 @@ from monitor.diagnosis.observe import observations_from_recording
 
 RPM = math.pi / 30
 
-_HEAD = """
-[scenario]
-name = "t"
-machine = "tg450"
-start = "2021-06-14T08:00:00+00:00"
-duration = "{duration}"
-seed = {seed}
-[sampling]
-interval_s = 20
-jitter_s = 2
-truth_interval_s = 60
-[storage]
-deadband_um_pp = 1.0
-deadband_deg = 1.0
-heartbeat_s = 180
-[[unbalance]]
-z = 6.0
-me_kg_m = 0.05
-angle_deg = 0
-[unbalance_target]
-hotspot = "SR1"
-orbit_um_pp = 20.0
-speed_rpm = 3600
-[probes]
-names = ["DE X", "DE Y", "NDE X", "NDE Y", "END X", "END Y"]
-noise_um_pp = 0.5
-noise_deg = 0.5
-"""
-
-_SR = """
-[[hotspot]]
-name = "{name}"
-mechanism = "velocity"
-q_period_s = 3600
-h = {h}
-h_speed_rpm = 3600
-active = false
-{sat}
-"""
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+from bench_diagnosis import SURVEY_EVENTS, SURVEY_SCHEDULE, tg450_scenario  # noqa: E402
 
 
-def _simulate(body: str, *, duration="14 h", seed=1, hotspots=("SR1",), h=1.75, sat=""):
+def simulate_tg450(schedule, events, **kw):
+    """A simulated tg450 recording (bench_diagnosis.tg450_scenario: velocity heat input)."""
     if "tg450" not in model.available_machines():
         pytest.skip("machine tg450 not shipped")
-    text = _HEAD.format(duration=duration, seed=seed) + "".join(
-        _SR.format(name=n, h=h, sat=sat) for n in hotspots) + body
+    text = tg450_scenario(schedule, events, **kw)
     return simulate(parse_scenario(tomllib.loads(text), source="test.toml")).recording
-
-
-_SURVEY = """
-[[schedule]]
-t = 0
-speed_rpm = 3200
-[[schedule]]
-t = "290 min"
-speed_rpm = 3500
-ramp_s = 300
-[[schedule]]
-t = "520 min"
-speed_rpm = 3600
-ramp_s = 300
-[[event]]
-t = "30 min"
-kind = "brushes_in"
-[[event]]
-t = "150 min"
-kind = "brushes_out"
-[[event]]
-t = "315 min"
-kind = "brushes_in"
-[[event]]
-t = "350 min"
-kind = "brushes_out"
-[[event]]
-t = "545 min"
-kind = "brushes_in"
-[[event]]
-t = "580 min"
-kind = "brushes_out"
-"""
 
 
 @pytest.fixture(scope="module")
 def one_slip_ring():
     """The issue's case: a 3-speed recording of one slip ring (SR1) with velocity heat input."""
-    rec = _simulate(_SURVEY, duration="12 h", seed=16)
+    rec = simulate_tg450(SURVEY_SCHEDULE, SURVEY_EVENTS, duration="12 h", seed=16)
     system = model.load_machine("tg450")
     obs, rows, _ = observations_from_recording(rec)
     return system, diagnose(system, obs)
@@ -164,17 +96,7 @@ def test_growth_label_must_agree_with_h_against_h_star():
         assert seg["observed"] == "decaying" and seg["model_growth"] == "growing"
 
 
-_ONE_RUN = """
-[[schedule]]
-t = 0
-speed_rpm = 3600
-[[event]]
-t = "40 min"
-kind = "brushes_in"
-[[event]]
-t = "75 min"
-kind = "brushes_out"
-"""
+ONE_RUN = ([(0, 3600)], [(40, "brushes_in"), (75, "brushes_out")])
 
 
 def test_a_spiral_saturating_within_its_piece_is_not_read_as_decaying():
@@ -182,9 +104,8 @@ def test_a_spiral_saturating_within_its_piece_is_not_read_as_decaying():
     the plain single-exponential fit calls it decaying, which biased h low (issue 16). The piece
     must be labelled saturating with its onset growth rate closer to the truth; the same run
     without saturation must not be."""
-    sat = _simulate(_ONE_RUN, duration="3 h", seed=5, hotspots=("SR1", "SR2"),
-                    sat='saturation_um_pp = 150\nsaturation = "rational"')
-    lin = _simulate(_ONE_RUN, duration="3 h", seed=5, hotspots=("SR1", "SR2"))
+    sat = simulate_tg450(*ONE_RUN, duration="3 h", seed=5, hotspots=("SR1", "SR2"), saturation_um_pp=150)
+    lin = simulate_tg450(*ONE_RUN, duration="3 h", seed=5, hotspots=("SR1", "SR2"))
     truth = lin.truth
     alpha_true = float(truth["alpha_per_s"][truth["alpha_per_s"] > 0].iloc[0])
     obs_s, rows_s, _ = observations_from_recording(sat)

@@ -19,20 +19,9 @@ import pytest
 import model
 from monitor.cli import main
 
-from test_diagnosis_consistency import _HEAD, _SR
+from test_diagnosis_consistency import tg450_scenario
 
 H0, S_SAT = 1.2, 20.0
-_BODY = """
-[[schedule]]
-t = 0
-speed_rpm = 3600
-[[event]]
-t = "40 min"
-kind = "brushes_in"
-[[event]]
-t = "400 min"
-kind = "brushes_out"
-"""
 
 
 @pytest.fixture(scope="module")
@@ -40,9 +29,9 @@ def recording(tmp_path_factory):
     if "tg450" not in model.available_machines():
         pytest.skip("machine tg450 not shipped")
     d = tmp_path_factory.mktemp("limit")
-    text = _HEAD.format(duration="9 h", seed=7).replace("orbit_um_pp = 20.0", "orbit_um_pp = 0.4") + "".join(
-        _SR.format(name=n, h=H0, sat=f'saturation_um_pp = {S_SAT}\nsaturation = "rational"') for n in ("SR1", "SR2"))
-    (d / "lc.toml").write_text(text + _BODY)
+    (d / "lc.toml").write_text(tg450_scenario([(0, 3600)], [(40, "brushes_in"), (400, "brushes_out")], duration="9 h",
+                                              seed=7, hotspots=("SR1", "SR2"), h=H0, saturation_um_pp=S_SAT,
+                                              unbalance_orbit_um_pp=0.4))
     with contextlib.redirect_stdout(io.StringIO()):
         assert main(["simulate", str(d / "lc.toml"), "-o", str(d / "lc.mcap")]) == 0
     return d / "lc.mcap"
