@@ -119,3 +119,21 @@ def test_a_spiral_saturating_within_its_piece_is_not_read_as_decaying():
     assert o.growth_label == "saturating" and o.alpha_per_s > 0
     plain = next(r for r in rows_s if r.get("saturation"))
     assert abs(o.alpha_per_s - alpha_true) < abs(plain["alpha_per_s"] - alpha_true)
+
+
+def test_saturating_survey_heat_ratio_is_not_biased_low():
+    """The shipped speed survey's physics (both slip rings, velocity, h = 1.75 at 3600 rpm, heat ratio
+    halved at a 150 um pp orbit), simulated here: the old single-exponential reading gave h(3600) 24 %
+    low and called the 3600 rpm run decaying. Now the brush runs that saturate within their piece are
+    labelled so, every growth label agrees with the winner's h vs h*, and h at 3600 rpm is within
+    10 % of the truth (what remains is the saturation inside the early windows)."""
+    rec = simulate_tg450(SURVEY_SCHEDULE, SURVEY_EVENTS, duration="12 h", seed=3200, hotspots=("SR1", "SR2"),
+                         saturation_um_pp=150)
+    system = model.load_machine("tg450")
+    obs, _, _ = observations_from_recording(rec)
+    d = diagnose(system, obs)
+    assert d.identifiable and d.winner.mechanism == "velocity" and d.summary is not None
+    assert not any(o.heat_input and o.growth_label == "decaying" for o in obs)
+    assert all(e.passed for e in d.winner.evidence if e.test.startswith("growth vs h*"))
+    h3600 = d.summary.h_operating
+    assert d.summary.operating_speed_rpm == pytest.approx(3600) and abs(h3600 / 1.75 - 1) < 0.10, h3600

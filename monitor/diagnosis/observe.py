@@ -161,9 +161,10 @@ def _saturation_within(ts, Zs, fit, *, n_sigma=5.0):
 
     Fits z_j = c_j + b_j exp(lam0 tau + beta tau^2 / 2), tau = t - t0 (the eigenvalue drifting
     linearly, lam(tau) = lam0 + beta tau), by variable projection on (lam0, beta) with the
-    noise of ``fit``. A falling growth rate, Re beta < 0 by ``n_sigma`` standard deviations,
-    means the piece is not one exponential spiral: its single-exponential (alpha, omega) is
-    then biased low (the spiral levels off within the window, e.g. the shipped speed survey's
+    noise of ``fit``. Saturation scales lam + q down, so a falling growth rate (Re beta < 0)
+    or a slowing spiral (Im beta against omega), by ``n_sigma`` standard deviations and with a
+    chi^2 gain above n_sigma^2, means the piece is not one exponential spiral: its
+    single-exponential (alpha, omega) is then biased low (the spiral levels off within the window, e.g. the shipped speed survey's
     3500 and 3600 rpm runs, whose heat ratio falls from 1.7 to 1.0 within 35 min).
 
     Returns None (no significant saturation) or (lam0, lam0_std, beta, beta_std).
@@ -201,7 +202,11 @@ def _saturation_within(ts, Zs, fit, *, n_sigma=5.0):
     std = np.sqrt(np.maximum(np.diag(cov), 0.0))
     beta, beta_std = sol.x[2] / ts_scale**2, std[2] / ts_scale**2
     gain = float(r0 @ r0 - sol.fun @ sol.fun) / s2  # chi^2 improvement of the two extra parameters
-    if not (beta < -n_sigma * beta_std and gain > n_sigma**2):
+    # saturation scales lam + q (both alpha + q and omega) down: the growth rate falls, or the
+    # spiral slows (Im beta against omega) while the growth is too poorly determined to show it
+    beta_w, beta_w_std = sol.x[3] / ts_scale**2, std[3] / ts_scale**2
+    slows = beta_w * np.sign(fit.omega_rad_s) < -n_sigma * beta_w_std
+    if not ((beta < -n_sigma * beta_std or slows) and gain > n_sigma**2):
         return None
     lam0 = complex(sol.x[0], sol.x[1]) / ts_scale
     return lam0, complex(std[0], std[1]) / ts_scale, complex(beta, sol.x[3] / ts_scale**2), beta_std
@@ -363,8 +368,9 @@ def observations_from_recording(rec, *, min_segment_s=1200.0, min_turns=0.25, si
                         alpha_std=float(max(lam_std.real, d, o.alpha_std)),
                         omega_std=float(max(lam_std.imag, d, o.omega_std)))
             obs.append(o)
-            row.update(status=f"spiral, {o.direction}, growing then saturating within the piece (growth rate "
-                              f"{lam0.real:+.2e} 1/s at the onset, falling {-beta.real:.2e} 1/s^2), {turns:.2f} turns",
+            row.update(status=f"spiral, {o.direction}, saturating within the piece (onset alpha {lam0.real:+.2e} 1/s, "
+                              f"omega {lam0.imag:+.2e} rad/s; drift {beta.real:+.1e}, {beta.imag:+.1e} 1/s^2), "
+                              f"{turns:.2f} turns",
                        used=True, saturation={"alpha_onset": lam0.real, "omega_onset": lam0.imag,
                                               "alpha_drift": beta.real, "omega_drift": beta.imag})
         elif not done:
