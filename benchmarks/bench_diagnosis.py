@@ -315,6 +315,131 @@ def metrics(rows):
     }
 
 
+# --------------------------------------------------------------------------- speed (issue 16)
+
+def tg450_scenario(schedule, events, *, duration="12 h", seed=16, hotspots=("SR1",), h=1.75, saturation_um_pp=None,
+                   unbalance_orbit_um_pp=20.0):
+    """Scenario TOML text on tg450: velocity heat input at ``hotspots`` (h at 3600 rpm, q for a
+    1 h period there, optionally rational saturation), six bearing probes, residual unbalance
+    scaled to ``unbalance_orbit_um_pp`` at SR1; ``schedule`` [(t_min, rpm)], ``events``
+    [(t_min, kind)]. Shared by this benchmark and the tests (tests/test_diagnosis_consistency.py)."""
+    out = [f"""[scenario]
+name = "bench"
+machine = "tg450"
+start = "2021-06-14T08:00:00+00:00"
+duration = "{duration}"
+seed = {seed}
+[sampling]
+interval_s = 20
+jitter_s = 2
+truth_interval_s = 60
+[storage]
+deadband_um_pp = 1.0
+deadband_deg = 1.0
+heartbeat_s = 180
+[[unbalance]]
+z = 6.0
+me_kg_m = 0.05
+angle_deg = 0
+[unbalance_target]
+hotspot = "SR1"
+orbit_um_pp = {unbalance_orbit_um_pp}
+speed_rpm = 3600
+[probes]
+names = ["DE X", "DE Y", "NDE X", "NDE Y", "END X", "END Y"]
+noise_um_pp = 0.5
+noise_deg = 0.5
+"""]
+    for n in hotspots:
+        out.append(f'[[hotspot]]\nname = "{n}"\nmechanism = "velocity"\nq_period_s = 3600\nh = {h}\n'
+                   'h_speed_rpm = 3600\nactive = false\n'
+                   + (f'saturation_um_pp = {saturation_um_pp}\nsaturation = "rational"\n' if saturation_um_pp else ""))
+    for k, (t, rpm) in enumerate(schedule):
+        out.append(f'[[schedule]]\nt = "{t} min"\nspeed_rpm = {rpm}\n' + ("ramp_s = 300\n" if k else ""))
+    for t, kind in events:
+        out.append(f'[[event]]\nt = "{t} min"\nkind = "{kind}"\n')
+    return "".join(out)
+
+
+# one slip ring, three speeds: brush runs with straight returns after them
+SURVEY_SCHEDULE = [(0, 3200), (290, 3500), (520, 3600)]
+SURVEY_EVENTS = [(30, "brushes_in"), (150, "brushes_out"), (315, "brushes_in"), (350, "brushes_out"),
+                 (545, "brushes_in"), (580, "brushes_out")]
+
+
+def _timed(cmd, repeat):
+    """Best-of-``repeat`` wall and the CPU (user + system) of that run of a child process, s."""
+    import resource
+    import subprocess
+
+    best = None
+    env = dict(os.environ, CI="true", OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
+    for _ in range(repeat):
+        r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        t0 = time.perf_counter()
+        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+        wall = time.perf_counter() - t0
+        r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
+        if best is None or wall < best[0]:
+            best = (wall, cpu)
+    return best
+
+
+def speed(repeat=3):
+    """Wall and CPU of ``spiralwatch diagnose`` on recordings of three speed segments.
+
+    Recordings: the shipped speed survey (if present) and one simulated here (one slip ring,
+    velocity heat input, 3200/3500/3600 rpm). Baseline in the same run: the command line's
+    start-up alone (``spiralwatch --help``: Python, numpy, scipy, the model imports), so the
+    ratio shows how much the diagnosis adds to it. Also the in-process stages (read,
+    observations, diagnose without and with the winner summary) of one run.
+    """
+    if "tg450" not in model.available_machines():
+        return None
+    exe = [sys.executable, "-m", "monitor.cli"]
+    recs = []
+    shipped = ROOT / "recordings" / "speed_survey.mcap"
+    if shipped.exists():
+        recs.append(("recordings/speed_survey.mcap", shipped))
+    tmp = Path(tempfile.mkdtemp(prefix="bench_diag_"))
+    (tmp / "survey.toml").write_text(tg450_scenario(SURVEY_SCHEDULE, SURVEY_EVENTS))
+    _timed(exe + ["simulate", str(tmp / "survey.toml"), "-o", str(tmp / "survey.mcap")], 1)
+    recs.append(("simulated 3-speed, one slip ring", tmp / "survey.mcap"))
+    base = _timed(exe + ["--help"], repeat)
+    rows = []
+    from monitor.diagnosis.observe import observations_from_recording
+    from monitor.io.csvfile import read_any
+
+    system = model.load_machine("tg450")
+    for name, path in recs:
+        wall, cpu = _timed(exe + ["diagnose", str(path), "--machine", "tg450", "--json"], repeat)
+        t0 = time.perf_counter()
+        rec = read_any(path)
+        t1 = time.perf_counter()
+        obs, _rows, _ = observations_from_recording(rec)
+        t2 = time.perf_counter()
+        diagnose(system, obs, summarize=False)
+        t3 = time.perf_counter()
+        d = diagnose(system, obs)
+        t4 = time.perf_counter()
+        rows.append({"recording": name, "wall_s": wall, "cpu_s": cpu, "ratio_to_startup": wall / base[0],
+                     "read_s": t1 - t0, "observe_s": t2 - t1, "diagnose_s": t3 - t2, "diagnose_summary_s": t4 - t3,
+                     "answer": None if d.answer is None else f"{d.answer[0]} / {d.answer[1]}"})
+    return {"startup_wall_s": base[0], "startup_cpu_s": base[1], "repeat": repeat, "rows": rows, "target_wall_s": 2.0}
+
+
+def _print_speed(sp):
+    print(f"diagnose speed (best of {sp['repeat']} runs; baseline: CLI start-up 'spiralwatch --help' "
+          f"{sp['startup_wall_s']:.2f} s wall, {sp['startup_cpu_s']:.2f} s CPU; target <= {sp['target_wall_s']:g} s wall)")
+    print("| recording | wall (s) | CPU (s) | wall / start-up | read | observe | diagnose | + summary | answer |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for r in sp["rows"]:
+        print(f"| {r['recording']} | {r['wall_s']:.2f} | {r['cpu_s']:.2f} | {r['ratio_to_startup']:.2f} | "
+              f"{r['read_s']:.2f} | {r['observe_s']:.2f} | {r['diagnose_s']:.2f} | {r['diagnose_summary_s']:.2f} | "
+              f"{r['answer']} |")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--cases", type=int, default=300)
@@ -322,14 +447,20 @@ def main(argv=None):
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--verbose", action="store_true")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--no-speed", action="store_true", help="skip the diagnose timing on 3-speed recordings")
+    ap.add_argument("--repeat", type=int, default=3, help="timing runs per recording (best is reported)")
     a = ap.parse_args(argv)
+    sp = None if a.no_speed else speed(a.repeat)
     rows, elapsed = run(a.cases, a.seed, verbose=a.verbose and not a.json)
     m = metrics(rows)
     m["seconds"] = elapsed
     m["machines"] = available_machines()
+    m["speed"] = sp
     if a.json:
         print(json.dumps(m))
         return 0
+    if sp is not None:
+        _print_speed(sp)
     print(f"diagnosis benchmark: {m['cases']} cases on {', '.join(m['machines'])} ({elapsed:.0f} s)")
     print(f"  top-1 (>= 1 turn at >= 2 speeds): {m['top1_rich']:.3f} of {m['n_rich']}  (target >= 0.90)")
     if m["calibration_p90"] is not None:

@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 import scipy.linalg as sla
-from scipy.stats import chi2 as _chi2
+from scipy.special import chdtrc
 
 from model.thermal import ReducedProblem, _Q, _small_eig, mechanism_order
 
@@ -31,6 +31,15 @@ def _quasi_static_gains(E0, W, k, q_ref=1e-3):
     fin = np.isfinite(hs) & (np.abs(hs) > 0)
     idx = np.flatnonzero(fin)[np.argsort(np.abs(hs[fin]))][: m2 // 2]
     return 1.0 / hs[idx], vs[:, idx]
+
+
+def _chi2_sf(x, dof):
+    """Survival function of the chi^2 distribution, P(X > x) on dof degrees of freedom.
+
+    scipy.special.chdtrc (the same numbers as scipy.stats.chi2.sf without importing
+    scipy.stats, which costs the command line about 0.6 s).
+    """
+    return chdtrc(dof, x)
 
 
 def _quadrant_chi2(m, C):
@@ -247,26 +256,51 @@ def _global_fit(fits, obs_list, k, st: DiagnosisSettings):
         return x[0], x[1], x[2:2 + n], x[2 + n:2 + 2 * n]
 
     def resid(x, with_penalty=True):
+        return _resid_jac(x, with_penalty, False)
+
+    def jac(x):
+        return _resid_jac(x, True, True)
+
+    def _resid_jac(x, with_penalty, want_jac):
+        # residual rows and, for want_jac, their exact Jacobian (the max(0, .) rows are
+        # one-sided: zero slope where inactive); parameters (ln q0, ln v0, eta_q, eta_p)
         lq, lv, eq, ep = split(x)
         out = []
+        jr = []  # per row: list of (column, derivative)
         pen = [max(0.0, lqlo - lq) / w, max(0.0, lq - lqhi) / w]
+        jpen = [[(0, -1.0 / w)] if lq < lqlo else [], [(0, 1.0 / w)] if lq > lqhi else []]
         for i, (lc, uv, Li, su, sv, scale) in enumerate(data):
             u = math.exp(lq + eq[i])
             v = math.exp(lv + ep[i]) * scale
+            cq, cp = 2 + i, 2 + n + i
             if lc == "off":
-                out.append((uv[0] - u) / su)
-                out.append(0.0)
+                out += [(uv[0] - u) / su, 0.0]
+                jr += [[(0, -u / su), (cq, -u / su)], []]
             elif lc:
                 out.append((uv[0] - u) / su)
+                jr.append([(0, -u / su), (cq, -u / su)])
                 out.append(max(0.0, uv[1] - v) / sv)
+                jr.append([(1, -v / sv), (cp, -v / sv)] if uv[1] > v else [])
             else:
                 out.extend(Li @ (uv - np.array([u, v])))
-            out.append(eq[i] / sq)
-            out.append(ep[i] / sp)
+                for row in Li:
+                    jr.append([(0, -row[0] * u), (cq, -row[0] * u), (1, -row[1] * v), (cp, -row[1] * v)])
+            out += [eq[i] / sq, ep[i] / sp]
+            jr += [[(cq, 1.0 / sq)], [(cp, 1.0 / sp)]]
             if lc != "off":
                 lh = lv + ep[i] + math.log(scale) - lq - eq[i]
+                dlh = [(1, 1.0), (cp, 1.0), (0, -1.0), (cq, -1.0)]
                 pen += [max(0.0, lhlo - lh) / w, max(0.0, lh - lhhi) / w]
-        return np.array(out + (pen if with_penalty else []))
+                jpen += [[(c, -d / w) for c, d in dlh] if lh < lhlo else [],
+                         [(c, d / w) for c, d in dlh] if lh > lhhi else []]
+        if not want_jac:
+            return np.array(out + (pen if with_penalty else []))
+        rows_j = jr + (jpen if with_penalty else [])
+        J = np.zeros((len(rows_j), 2 + 2 * n))
+        for r, entries in enumerate(rows_j):
+            for c, d in entries:
+                J[r, c] += d
+        return J
 
     starts = []
     for lc, uv, _, _, _, sc in data:
@@ -286,7 +320,7 @@ def _global_fit(fits, obs_list, k, st: DiagnosisSettings):
         x0 = np.concatenate([[np.clip(lq0, lo[0] + 1e-6, hi[0] - 1e-6), np.clip(lv0, lo[1] + 1e-6, hi[1] - 1e-6)],
                              np.zeros(2 * n)])
         try:
-            sol = least_squares(resid, x0, bounds=(lo, hi), method="trf", x_scale=1.0, xtol=1e-10, ftol=1e-10,
+            sol = least_squares(resid, x0, jac=jac, bounds=(lo, hi), method="trf", x_scale=1.0, xtol=1e-10, ftol=1e-10,
                                 max_nfev=200)
         except (ValueError, FloatingPointError):
             continue
@@ -364,10 +398,16 @@ def _evaluate(cand: Candidate, seg_models, obs_list, hot_index, probe_names, st:
                     f"growth {at}", ok, (1.0 / g.real) if g.real > 0 else None,
                     "observed growing; " + (f"the model can grow above h* ~ {1 / g.real:.3g}" if ok
                                             else "the model cannot grow at this speed (Re G <= 0: no threshold)")))
-            else:
+            elif gl == "decaying":
                 ev.append(Evidence(f"growth {at}", True, (1.0 / g.real) if g.real > 0 else None,
-                                   f"observed {gl.replace('_', ' ')}; possible for h below the threshold"
-                                   + (" (at it for a limit circle)" if gl == "limit_circle" and g.real > 0 else "")))
+                                   "observed decaying; possible for h below the threshold"
+                                   + (f" h* ~ {1 / g.real:.3g}" if g.real > 0 else " (none at this speed)")))
+            else:  # saturating or a limit circle: the linear heat input reaches the threshold
+                ok = g.real > 0
+                ev.append(Evidence(f"growth {at}", ok, (1.0 / g.real) if ok else None,
+                                   f"observed {gl.replace('_', ' ')}; " + (
+                                       f"the linear h must reach h* ~ {1 / g.real:.3g}, the saturated h falls to "
+                                       "it" if ok else "the model cannot grow at this speed (Re G <= 0)")))
             ev.append(Evidence(f"h > 0 {at}", f.v > 0, f.h, f"h q = {f.v:.3g} 1/s implied"))
             ev.append(Evidence(f"q > 0 {at}", f.q > 0, f.q, f"q = {f.q:.3g} 1/s implied"))
             if not f.feasible:
@@ -383,7 +423,7 @@ def _evaluate(cand: Candidate, seg_models, obs_list, hot_index, probe_names, st:
                                f"({', '.join(f.pattern_probes) or 'none'}); needs two or more"))
         else:
             loglik -= f.pattern_chi2
-            pv = float(_chi2.sf(2 * f.pattern_chi2, f.pattern_dof))
+            pv = float(_chi2_sf(2 * f.pattern_chi2, f.pattern_dof))
             worst = ""
             if f.pattern_probes:
                 bi = {p: o.b[o.probes.index(p)] for p in f.pattern_probes}
@@ -408,12 +448,12 @@ def _evaluate(cand: Candidate, seg_models, obs_list, hot_index, probe_names, st:
         loglik -= 0.5 * (gf["chi2"] + gf["penalty"])
         n_used = len(gf["segments"])
         if gf["dof"] > 0:
-            pv = float(_chi2.sf(gf["chi2"], gf["dof"]))
+            pv = float(_chi2_sf(gf["chi2"], gf["dof"]))
             ev.append(Evidence("cross-speed p, q", pv > 0.01, pv,
                                f"one (p, q) for {n_used} segments: chi^2 = {gf['chi2']:.3g} on {gf['dof']} dof "
                                f"(h ~ W^{k + 1}, q constant)"))
         else:
-            pv = float(_chi2.sf(gf["chi2"], 1)) if gf["chi2"] > 0 else 1.0
+            pv = float(_chi2_sf(gf["chi2"], 1)) if gf["chi2"] > 0 else 1.0
             ev.append(Evidence("fit q > 0, h > 0", gf["chi2"] < 4.0, gf["chi2"],
                                f"chi^2 = {gf['chi2']:.3g} to reach the measured (alpha, omega) with q > 0, h > 0"
                                "; cross-speed test void (needs two or more speeds)"))
@@ -429,6 +469,7 @@ def _evaluate(cand: Candidate, seg_models, obs_list, hot_index, probe_names, st:
         ev.append(Evidence("h in range", ch < 4.0, max(hs) if hs else None,
                            "h = " + ", ".join(f"{x:.3g}" for x in hs)
                            + f"; plausible {st.h_range[0]:g}-{st.h_range[1]:g}"))
+        ev.extend(_growth_vs_threshold(fits, obs_list, h_seg, qf, pf, st))
         for sg in gf["segments"]:
             if sg["limit_circle"] and sg["h_seen"] is not None:
                 okl = sg["h_model"] >= 0.8 * sg["h_seen"]
@@ -439,6 +480,43 @@ def _evaluate(cand: Candidate, seg_models, obs_list, hot_index, probe_names, st:
                                    + f"; the linear heat ratio there is {sg['h_model']:.3g}"
                                    + (" (reaches it: consistent)" if okl else " (falls short)")))
     return loglik, fits, ev, q, qf, p, pf, tuple(h_seg)
+
+
+def _growth_vs_threshold(fits, obs_list, h_seg, q_factor, p_factor, st: DiagnosisSettings):
+    """Evidence: the observed growth label agrees with the candidate's own h vs h* per segment.
+
+    h is the cross-speed estimate p W^(k+1) / q, h* = 1 / Re G the quasi-static threshold
+    of the matched mode. The label disagrees when ln(h / h*) lies beyond 2 sigma on the
+    wrong side, sigma from the 1-sigma factors of q and p and the eigenvalue model error:
+    growing, saturating or a limit circle need h >= h* (the linear heat input reaches the
+    threshold), decaying needs h <= h*.
+    """
+    out = []
+    lq = math.log(q_factor) if q_factor else 0.0
+    lp = math.log(p_factor) if p_factor else 0.0
+    sig = math.sqrt(lq**2 + lp**2 + st.eig_model_error**2)
+    for f, o, h in zip(fits, obs_list, h_seg):
+        if f is None or not o.heat_input or h is None or not h > 0:
+            continue
+        g = f.loop_gain
+        gl = o.growth_label
+        at = f"@{o.speed_rpm:g} rpm"
+        if g.real <= 0:
+            ok = gl == "decaying"
+            out.append(Evidence(f"growth vs h* {at}", ok, None,
+                                f"observed {gl.replace('_', ' ')}; no threshold at this speed: the candidate decays "
+                                "for every h" + ("" if ok else " (disagrees)")))
+            continue
+        h_star = 1.0 / g.real
+        x = math.log(h / h_star)
+        grows = gl != "decaying"
+        ok = x > -2 * sig if grows else x < 2 * sig
+        model_says = "grows" if x > 0 else "decays"
+        out.append(Evidence(f"growth vs h* {at}", bool(ok), h / h_star,
+                            f"observed {gl.replace('_', ' ')}; the candidate's h = {h:.3g} "
+                            f"{'>' if x > 0 else '<'} h* ~ {h_star:.3g}: it {model_says} here"
+                            + ("" if ok else " (disagrees)")))
+    return out
 
 
 def _probe_shortage(n_probes: int, unknown) -> str:
