@@ -21,9 +21,8 @@ import math
 from pathlib import Path
 
 import model
-from monitor.cli import CliError, _int_type, _table, add_json_option, command, emit_json, warn
+from monitor.cli import RPM, CliError, _int_type, _table, add_json_option, command, emit_json, warn
 
-from monitor.diagnosis.observe import RPM, observations_from_recording
 
 
 # --------------------------------------------------------------------------- command
@@ -84,7 +83,8 @@ def _fmt(x, spec=".3g", none="-"):
     arguments=_args,
 )
 def cmd_diagnose(args) -> int:
-    from monitor.diagnosis.diagnosis import diagnose
+    from monitor.diagnosis.diagnosis import diagnose  # here, not at import: the parser stays light
+    from monitor.diagnosis.observe import observations_from_recording
     from monitor.io.csvfile import read_any
 
     if not args.recording.exists():
