@@ -19,6 +19,9 @@ def _daemon_args(p):
                    help="daemon configuration: machines, sources, sinks, checkpoint dir, limits (docs/daemon.md)")
     p.add_argument("--check", action="store_true",
                    help="check the configuration and print what would run, then exit (0: valid, 2: invalid)")
+    p.add_argument("--partition", metavar="I/N",
+                   help="own the machines whose partition (a stable hash of the name) is I of N; overrides "
+                        "[daemon] partition; '{partition}' in the config's paths becomes I (docs/fleet.md)")
     p.add_argument("--log-level", choices=("debug", "info", "warning", "error"),
                    help="log level on stderr (default: [daemon] log_level, else info)")
     add_json_option(p)
@@ -31,7 +34,12 @@ def _summary(cfg) -> dict:
                       "tracker_class": m.tracker_class, "tracker": m.tracker} for m in cfg.machines],
         "sources": {"tcp": None if cfg.tcp is None else f"{cfg.tcp.host}:{cfg.tcp.port}",
                     "opcua": [o.url for o in cfg.opcua],
-                    "tail": [{"path": str(t.path), "machine": t.machine, "format": t.format} for t in cfg.tail]},
+                    "tail": [{"path": str(t.path), "machine": t.machine, "format": t.format} for t in cfg.tail],
+                    "nats": None if cfg.nats is None else {"url": cfg.nats.url, "stream": cfg.nats.stream,
+                                                           "site": cfg.nats.site,
+                                                           "publish_results": cfg.nats.publish_results}},
+        "partition": None if cfg.partition is None else list(cfg.partition),
+        "fleet_machines": cfg.fleet_machines,
         "sinks": {"mcap": None if cfg.mcap is None else str(cfg.mcap.dir),
                   "rerun": None if cfg.rerun is None else cfg.rerun.url,
                   "alarms": None if cfg.alarms_path is None else str(cfg.alarms_path),
@@ -68,19 +76,23 @@ def _setup_logging(level: str) -> None:
 def cmd_daemon(args) -> int:
     from monitor.apps.daemon.core import load_config, run_daemon
 
-    cfg = load_config(args.config)
+    cfg = load_config(args.config, partition=args.partition)
     if args.check:
         s = _summary(cfg)
         if args.json:
             emit_json("spiralwatch.daemon.check/1", s)
         else:
-            lines = [f"{cfg.source}: valid; {len(cfg.machines)} machine(s)"]
+            share = "" if len(cfg.machines) == cfg.fleet_machines else (
+                f" of {cfg.fleet_machines}" + (f" (partition {cfg.partition[0]} of {cfg.partition[1]})"
+                                               if cfg.partition else " (owns)"))
+            lines = [f"{cfg.source}: valid; {len(cfg.machines)} machine(s){share}"]
             for m in s["machines"]:
                 lines.append(f"  machine {m['name']}: probes {', '.join(m['probes'])}"
                              + (f" (machine file {m['machine_file']})" if m["machine_file"] else ""))
             src = s["sources"]
             lines.append(f"  sources: tcp {src['tcp'] or 'off'}; opcua {', '.join(src['opcua']) or 'off'}; "
-                         f"tail {', '.join(t['path'] for t in src['tail']) or 'off'}")
+                         f"tail {', '.join(t['path'] for t in src['tail']) or 'off'}; "
+                         f"nats {src['nats']['url'] + ' stream ' + src['nats']['stream'] if src['nats'] else 'off'}")
             sk = s["sinks"]
             lines.append(f"  sinks: mcap {sk['mcap'] or 'off'}; rerun {sk['rerun'] or 'off'}; "
                          f"alarms {sk['alarms'] or 'log only'}; http {sk['http'] or 'off'}")

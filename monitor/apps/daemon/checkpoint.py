@@ -278,13 +278,20 @@ class Checkpointing:
             self._batch_source = keep
 
     def flush_sinks(self) -> None:
+        """Flush every machine's sink; then the sources learn that what was processed is
+        durable (NATS acknowledges it, unless a sink failed to flush)."""
+        ok = True
         for mr in self.machines.values():
             if mr.sink is not None:
                 try:
                     mr.sink.flush()
                 except Exception as err:  # noqa: BLE001
+                    ok = False
                     self._sink_error("mcap", err)
         self.last_flush_mono = time.monotonic()
+        if ok:
+            for s in self.sources:
+                s.on_flush()
 
     def _restore(self, ck: dict | None) -> None:
         for mc in self.config.machines:

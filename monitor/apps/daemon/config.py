@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
 import os
 import re
@@ -12,6 +13,7 @@ from pathlib import Path
 from monitor.apps.daemon.adapter import DEFAULT_TRACKER, TrackerAdapter
 from model.tomlio import read_toml
 from monitor.apps.daemon.errors import DaemonConfigError
+from monitor.apps.publish import subject_token
 from monitor.io.records import ProbeInfo
 from spiralwatch_errors import SpiralwatchError
 
@@ -109,6 +111,24 @@ class TailConfig:
 
 
 @dataclass(frozen=True)
+class NatsConfig:
+    """``[sources.nats]``: a durable JetStream pull consumer per machine (docs/daemon.md)."""
+
+    url: str = "nats://127.0.0.1:4222"
+    stream: str = "SPIRALWATCH"
+    site: str = "*"  # subject token of the site; "*": any site
+    consumer_prefix: str = "spiralwatch"  # durable consumer of a machine: <prefix>_<machine token>
+    create_stream: bool = True  # create the stream on spiralwatch.> when it is missing
+    batch: int = 256  # messages per fetch
+    fetch_timeout_s: float = 1.0
+    ack_wait_s: float = 30.0
+    max_ack_pending: int = 20000
+    connect_timeout_s: float = 3.0
+    publish_results: bool = False  # estimates, states, alarms to spiralwatch.<site>.<machine>.results.<kind>
+    results_interval_s: float = 1.0  # at most one estimate per machine per interval
+
+
+@dataclass(frozen=True)
 class McapConfig:
     dir: Path
     compression: str = "zstd"
@@ -148,16 +168,39 @@ class DaemonConfig:
     tcp: TcpConfig | None = None
     opcua: tuple = ()
     tail: tuple = ()
+    nats: NatsConfig | None = None
     mcap: McapConfig | None = None
     rerun: RerunConfig | None = None
     alarms_path: Path | None = None
     http: HttpConfig | None = None
+    partition: tuple | None = None  # (i, n): this daemon owns the machines with partition_of(name, n) == i
+    fleet_machines: int = 0  # [[machine]] tables in the file (machines owned: len(machines))
 
     def machine(self, name: str) -> MachineConfig:
         for m in self.machines:
             if m.name == name:
                 return m
         raise KeyError(name)
+
+
+def partition_of(name: str, n: int) -> int:
+    """The partition (0 .. n-1) of a machine: a stable hash of its name (SHA-256, the same
+    in every process and release; Python's ``hash`` is salted per process)."""
+    return int.from_bytes(hashlib.sha256(name.encode("utf-8")).digest()[:8], "big") % int(n)
+
+
+_PARTITION = re.compile(r"^\s*(\d+)\s*(?:of|/)\s*(\d+)\s*$")
+
+
+def parse_partition(text: str, where: str) -> tuple[int, int]:
+    """``"i of N"`` (or ``"i/N"``) -> (i, N) with 0 <= i < N."""
+    m = _PARTITION.match(text) if isinstance(text, str) else None
+    if m is None:
+        _fail(where, f"partition = {text!r} must be \"i of N\" (0 <= i < N), e.g. \"0 of 2\"")
+    i, n = int(m.group(1)), int(m.group(2))
+    if not 0 <= i < n:
+        _fail(where, f"partition = {text!r}: need 0 <= i < N")
+    return i, n
 
 
 def _fail(where: str, msg: str):
@@ -219,7 +262,7 @@ def _get(d, key, where, kind, default=_REQUIRED, *, lo=None, gt=None, choices=No
     raise AssertionError(kind)  # pragma: no cover - programming error
 
 
-def _path(base: Path, text: str) -> Path:
+def _resolve(base: Path, text: str) -> Path:
     p = Path(os.path.expanduser(text))
     return p if p.is_absolute() else (base / p)
 
@@ -237,7 +280,7 @@ def _host(d, where):
 
 
 def _existing(base: Path, text: str, where: str, key: str) -> Path:
-    p = _path(base, text)
+    p = _resolve(base, text)
     if not p.is_file():
         _fail(where, f"{key} = {text!r}: no such file ({p})")
     return p
@@ -252,7 +295,7 @@ def _secret(d, where: str, base: Path, what: str) -> str | None:
     if f is not None and e is not None:
         _fail(where, f"give {fk} or {ek}, not both")
     if f is not None:
-        p = _path(base, f)
+        p = _resolve(base, f)
         try:
             lines = p.read_text(encoding="utf-8").splitlines()
         except (OSError, UnicodeDecodeError) as err:
@@ -294,7 +337,7 @@ def _machine_probes(spec: str, base: Path, where: str):
     """(name, ProbeInfo tuple) of a machine file (shipped name or path)."""
     import model
 
-    cand = _path(base, spec)
+    cand = _resolve(base, spec)
     target = str(cand) if cand.exists() else spec
     try:
         system = model.load_machine(target)
@@ -357,16 +400,27 @@ def _parse_machine(d, i, base: Path, src: str):
                          tracker_class=cls_path, slow_roll=slow)
 
 
-def parse_config(data: dict, *, base: Path | str = ".", source: str = "<config>") -> DaemonConfig:
+def parse_config(data: dict, *, base: Path | str = ".", source: str = "<config>",
+                 partition: str | None = None) -> DaemonConfig:
     """A :class:`DaemonConfig` from the parsed TOML ``data``; relative paths are resolved
-    against ``base`` (the directory of the config file). Raises DaemonConfigError."""
+    against ``base`` (the directory of the config file). ``partition`` ("i of N")
+    overrides ``[daemon] partition``. Raises DaemonConfigError."""
     base = Path(base)
     src = source
     _check_keys(data, src, {"daemon", "limits", "machine", "sources", "sinks"})
     dm = _get(data, "daemon", src, "table", {})
     w = f"{src}, [daemon]"
     _check_keys(dm, w, {"checkpoint_dir", "checkpoint_interval_s", "flush_interval_s", "replay_on_start",
-                        "log_level"})
+                        "log_level", "partition", "owns"})
+    part_text = partition if partition is not None else _get(dm, "partition", w, "str", None)
+    part = None if part_text is None else parse_partition(part_text, w if partition is None else "--partition")
+    owns = _get(dm, "owns", w, "strlist", None)
+    if part is not None and owns is not None:
+        _fail(w, "give partition or owns, not both")
+
+    def _path(b: Path, text: str) -> Path:  # "{partition}" in a path: this daemon's partition number
+        return _resolve(b, text.replace("{partition}", str(part[0])) if part is not None else text)
+
     ck_dir = _path(base, _get(dm, "checkpoint_dir", w, "str", "state"))
     ck_int = _get(dm, "checkpoint_interval_s", w, "float", 30.0, gt=0)
     fl_int = _get(dm, "flush_interval_s", w, "float", 1.0, gt=0)
@@ -402,9 +456,13 @@ def parse_config(data: dict, *, base: Path | str = ".", source: str = "<config>"
         if other != n:
             _fail(src, f"machines {other!r} and {n!r} would share the recording directory {safe_name(n)!r}; "
                   "rename one (letters, digits, '_', '.', '-')")
+    if owns is not None:
+        bad = [n for n in owns if n not in names]
+        if bad:
+            _fail(w, f"owns: {bad[0]!r} is not a [[machine]] (known: {', '.join(names)})")
 
     srcs = _get(data, "sources", src, "table", {})
-    _check_keys(srcs, f"{src}, [sources]", {"tcp", "opcua", "tail"})
+    _check_keys(srcs, f"{src}, [sources]", {"tcp", "opcua", "tail", "nats"})
     tcp = None
     if "tcp" in srcs:
         w = f"{src}, [sources.tcp]"
@@ -480,8 +538,20 @@ def parse_config(data: dict, *, base: Path | str = ".", source: str = "<config>"
                                 start=_get(t, "start", w, "str", "beginning", choices=("beginning", "end")),
                                 speed_rpm=_get(t, "speed_rpm", w, "float", None, lo=0),
                                 max_read_bytes=_get(t, "max_read_bytes", w, "int", 4 << 20, lo=4096)))
-    if tcp is None and not opcua and not tails:
-        _fail(src, "no source: configure [sources.tcp], [[sources.opcua]] or [[sources.tail]]")
+    nats = _parse_nats(srcs["nats"], f"{src}, [sources.nats]", names) if "nats" in srcs else None
+    if tcp is None and not opcua and not tails and nats is None:
+        _fail(src, "no source: configure [sources.tcp], [[sources.opcua]], [[sources.tail]] or [sources.nats]")
+    fleet_machines = len(machines)
+    if part is not None or owns is not None:  # this daemon's share; sources of the other machines are dropped
+        machines = [m for m in machines if (m.name in owns if owns is not None
+                                            else partition_of(m.name, part[1]) == part[0])]
+        if not machines:
+            _fail(f"{src}, [daemon]", f"partition {part[0]} of {part[1]} owns none of the {fleet_machines} "
+                  "[[machine]] (the partition of a machine is a hash of its name: use fewer partitions, or owns)")
+        mine = {m.name for m in machines}
+        tails = [t for t in tails if t.machine in mine]
+        opcua = [dataclasses.replace(o, probes=tuple(q for q in o.probes if q.machine in mine)) for o in opcua]
+        opcua = [o for o in opcua if o.probes]
 
     sinks = _get(data, "sinks", src, "table", {})
     _check_keys(sinks, f"{src}, [sinks]", {"mcap", "rerun", "alarms", "http"})
@@ -522,15 +592,41 @@ def parse_config(data: dict, *, base: Path | str = ".", source: str = "<config>"
         http = HttpConfig(host=_host(s, w), port=_port(s, w, 9108), token=_secret(s, w, base, "token"))
     return DaemonConfig(source=src, machines=tuple(machines), checkpoint_dir=ck_dir, checkpoint_interval_s=ck_int,
                         flush_interval_s=fl_int, replay_on_start=replay, log_level=level, limits=limits, tcp=tcp,
-                        opcua=tuple(opcua), tail=tuple(tails), mcap=mcap, rerun=rerun, alarms_path=alarms_path,
-                        http=http)
+                        opcua=tuple(opcua), tail=tuple(tails), nats=nats, mcap=mcap, rerun=rerun,
+                        alarms_path=alarms_path, http=http, partition=part, fleet_machines=fleet_machines)
 
 
-def load_config(path) -> DaemonConfig:
-    """Read and check DAEMON.toml (docs/daemon.md)."""
+def _parse_nats(t, w: str, names) -> NatsConfig:
+    keys = {f.name: f for f in dataclasses.fields(NatsConfig)}
+    _check_keys(t, w, keys)
+    kw = {}
+    for k, f in keys.items():
+        kind = {"str": "str", "bool": "bool", "int": "int"}.get(str(f.type), "float")
+        kw[k] = _get(t, k, w, kind, f.default, **({"gt": 0} if kind in ("int", "float") else {}))
+    if not kw["url"].startswith(("nats://", "tls://")):
+        _fail(w, f"url = {kw['url']!r} must start with nats:// or tls://")
+    if kw["site"] != "*" and not _TOKEN.match(kw["site"]):
+        _fail(w, f"site = {kw['site']!r}: one subject token (letters, digits, '_', '-') or \"*\"")
+    for k in ("stream", "consumer_prefix"):
+        if not _TOKEN.match(kw[k]):
+            _fail(w, f"{k} = {kw[k]!r}: letters, digits, '_' and '-' only")
+    tokens = {}
+    for n in names:  # a machine's subjects and consumer are named by its token
+        other = tokens.setdefault(subject_token(n), n)
+        if other != n:
+            _fail(w, f"machines {other!r} and {n!r} have the same NATS subject token {subject_token(n)!r}; rename one")
+    return NatsConfig(**kw)
+
+
+_TOKEN = re.compile(r"^[A-Za-z0-9_-]+$")
+
+
+def load_config(path, partition: str | None = None) -> DaemonConfig:
+    """Read and check DAEMON.toml (docs/daemon.md); ``partition`` ("i of N") overrides
+    ``[daemon] partition``."""
     path = Path(path)
     data = read_toml(path, "daemon configuration", DaemonConfigError)  # missing, huge, binary, nested: one error
-    return parse_config(data, base=path.resolve().parent, source=str(path))
+    return parse_config(data, base=path.resolve().parent, source=str(path), partition=partition)
 
 
 _SAFE = re.compile(r"[^A-Za-z0-9_.-]+")

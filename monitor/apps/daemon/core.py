@@ -51,6 +51,7 @@ from monitor.apps.daemon.errors import DaemonConfigError, DaemonError
 from monitor.apps.daemon.health import STATES, HttpServer, WindowSummary, health_report, make_registry
 from monitor.apps.daemon.ingest import REJECT_REASONS, Ingest
 from monitor.apps.daemon.machine import MachineRuntime
+from monitor.apps.daemon.nats import NatsSource
 from monitor.apps.daemon.opcua import OpcuaSource
 from monitor.apps.daemon.outputs import RerunSink, RollingMcap
 from monitor.apps.daemon.ratelimit import RejectLog
@@ -79,6 +80,8 @@ def build_sources(daemon) -> list:
         out.append(OpcuaSource(daemon, o, i))
     for t in cfg.tail:
         out.append(McapTail(daemon, t) if t.format == "mcap" else CsvTail(daemon, t))
+    if cfg.nats is not None:
+        out.append(NatsSource(daemon, cfg.nats))
     return out
 
 
@@ -106,6 +109,7 @@ class Daemon(Ingest, Checkpointing):
         self.sources: list = []
         self.http: HttpServer | None = None
         self.rerun: RerunSink | None = None
+        self.results = None  # publisher of estimates, states and alarms (NatsSource with publish_results)
         self.alarm_file = None
         self.lag = WindowSummary(10000)
         self.registry = make_registry(self)
@@ -482,6 +486,11 @@ class Daemon(Ingest, Checkpointing):
             self.write_checkpoint(clean=True)
         except OSError as err:
             log.error("final checkpoint failed: %s", err)
+        for s in self.sources:  # after the final flush: the last acknowledgements (NATS)
+            try:
+                await s.close()
+            except Exception as err:  # noqa: BLE001
+                log.error("closing %s: %s", s.name, err)
         if self.rerun is not None:
             self.rerun.close()
         if self.alarm_file is not None:
@@ -505,6 +514,7 @@ class Daemon(Ingest, Checkpointing):
         for s in self.sources:
             try:
                 await s.stop()
+                await s.close()
             except Exception:  # noqa: BLE001 - best effort
                 pass
         for mr in self.machines.values():

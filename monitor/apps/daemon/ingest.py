@@ -258,6 +258,11 @@ class Ingest:
             mr.state = upd.state
         if not live:
             return
+        if self.results is not None:  # results onto NATS (docs/fleet.md)
+            if upd.estimate is not None:
+                self.results.result(mr.name, "estimate", upd.estimate, s.t)
+            if upd.state is not None and upd.state != prev:
+                self.results.result(mr.name, "state", {"t": s.t, "state": upd.state, "previous": prev or ""}, s.t)
         alarms = list(upd.alarms)
         if not mr.tracker.has_alarms and prev is not None and upd.state is not None and upd.state != prev:
             alarms = [{"t": s.t, "kind": "state", "state": upd.state, "reason": f"{prev} -> {upd.state}"}]
@@ -305,6 +310,8 @@ class Ingest:
                 mr.sink.write_alarm({k: v for k, v in rec.items() if k != "schema"})  # the MCAP schema is versioned
             except Exception as err:  # noqa: BLE001
                 self._sink_error("mcap", err)
+        if self.results is not None:
+            self.results.result(mr.name, "alarm", rec, rec["t"])
         if self.rerun is not None:
             try:
                 self.rerun.text(mr.name, float(rec["t"]), f"{rec['kind']}: {rec['reason']} (state {rec['state']})")

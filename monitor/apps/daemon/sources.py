@@ -95,6 +95,12 @@ class Source:
     async def start(self) -> None:
         self.task = asyncio.create_task(self.supervise(), name=self.name)
 
+    def on_flush(self) -> None:
+        """The sinks were just flushed: what was processed before is durable (NATS acks it)."""
+
+    async def close(self) -> None:
+        """After the final flush and checkpoint of a stop (NATS: the last acknowledgements)."""
+
     async def stop(self) -> None:
         if self.task is not None:
             self.task.cancel()
