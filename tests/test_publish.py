@@ -4,48 +4,15 @@ from __future__ import annotations
 
 import asyncio
 import json
-import shutil
-import socket
 import subprocess
 import sys
-import time
 
 import pytest
 
-from monitor.io.csvfile import write_csv
 from monitor.io.mcapfile import samples_frame
 from monitor.io.records import Event, Metadata, Recording
 
-NATS = shutil.which("nats-server") or "/usr/sbin/nats-server"
-
-
-def _free_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-@pytest.fixture(scope="module")
-def nats_url(tmp_path_factory):
-    if not shutil.which(NATS):
-        pytest.fail("nats-server is not installed (.ci/run installs Debian's nats-server package)")
-    port = _free_port()
-    store = tmp_path_factory.mktemp("js")
-    proc = subprocess.Popen([NATS, "-js", "-a", "127.0.0.1", "-p", str(port), "--store_dir", str(store)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.monotonic() + 20
-    while time.monotonic() < deadline:
-        try:
-            socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
-            break
-        except OSError:
-            time.sleep(0.1)
-    else:
-        proc.kill()
-        pytest.fail("nats-server did not start")
-    yield f"nats://127.0.0.1:{port}"
-    proc.terminate()
-    proc.wait(timeout=10)
+from test_nats import _free_port, nats_server, nats_url  # noqa: F401 - fixtures: a real nats-server -js
 
 
 @pytest.fixture(scope="module")

@@ -107,10 +107,11 @@ class NatsSource(Source):
 
         self.lost = lost
         try:
-            # max_reconnect_attempts=1: with 0, nats-py retries the first connect forever
+            # max_reconnect_attempts=1: with 0, nats-py retries the first connect forever; the back-off is ours
             nc = await asyncio.wait_for(
                 nats.connect(self.cfg.url, connect_timeout=self.cfg.connect_timeout_s, allow_reconnect=False,
-                             max_reconnect_attempts=1, error_cb=quiet, disconnected_cb=closed, closed_cb=closed),
+                             max_reconnect_attempts=1, reconnect_time_wait=0.1, error_cb=quiet,
+                             disconnected_cb=closed, closed_cb=closed),
                 4 * self.cfg.connect_timeout_s)
         except (OSError, asyncio.TimeoutError, nats.errors.Error) as err:
             raise DaemonError(f"[sources.nats]: NATS broker {self.cfg.url!r} is unreachable: "
