@@ -180,6 +180,7 @@ class FleetResult:
 
 
 def dask_client(scheduler: str | None, workers: int):
+    import dask
     from distributed import Client, LocalCluster
 
     if scheduler:
@@ -187,9 +188,24 @@ def dask_client(scheduler: str | None, workers: int):
             return Client(scheduler, timeout="10s"), scheduler
         except (OSError, TimeoutError) as err:
             raise FleetError(f"Dask scheduler {scheduler!r} is unreachable: {err}") from err
-    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                           dashboard_address=None, silence_logs=40)
+    with dask.config.set(_local_worker_config()):
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                               dashboard_address=None, silence_logs=40)
     return Client(cluster), f"LocalCluster({workers})"
+
+
+def _local_worker_config() -> dict:
+    """Dask settings of the LocalCluster's workers. Two Dask defaults made one worker 1.3 to
+    1.5x slower than the serial loop on this CPU-bound work (bench_fleet.py, docs/fleet.md):
+    ``MALLOC_TRIM_THRESHOLD_=65536`` in the workers' environment (glibc hands freed memory
+    back to the system at once, so numpy's many temporary arrays fault their pages in
+    again: about 1.2x), and the statistical profiler (a stack sample of the task thread
+    every 10 ms: about 1.1x). Both are for long-lived shared clusters; here they are off."""
+    import dask
+
+    env = {k: v for k, v in (dask.config.get("distributed.nanny.pre-spawn-environ", {}) or {}).items()
+           if k != "MALLOC_TRIM_THRESHOLD_"}
+    return {"distributed.worker.profile.enabled": False, "distributed.nanny.pre-spawn-environ": env}
 
 
 def run_fleet(archive_dir, *, mapping=(), scheduler: str | None = None, workers: int | None = None,

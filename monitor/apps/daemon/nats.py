@@ -200,7 +200,7 @@ class NatsSource(Source):
             self.connected = False
             for t in [*tasks, lost]:
                 t.cancel()
-            await asyncio.gather(*tasks, lost, return_exceptions=True)
+            await asyncio.wait([*tasks, lost], timeout=5.0)  # bounded: a fetch must not hold a stop
 
     async def _read(self, machine: str, sub) -> None:
         import nats
@@ -321,7 +321,12 @@ class NatsSource(Source):
 
     async def stop(self) -> None:
         """Stop reading (the connection stays open for the acknowledgements of the final flush)."""
-        await super().stop()
+        if self.task is not None:
+            self.task.cancel()
+            done, _ = await asyncio.wait([self.task], timeout=10.0)
+            if not done:
+                log.error("nats: the source did not stop within 10 s; closing its connection")
+        self.connected = False
 
     async def close(self) -> None:
         """After the final flush: send the last acknowledgements and results, close."""
