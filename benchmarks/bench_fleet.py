@@ -266,7 +266,8 @@ def print_live(out: dict) -> None:
     t1, t2 = out["throughput_1"], out["throughput_2"]
     print(f"  {'daemons':<10}{'wall s':>10}{'samples/s':>12}{'vs 1':>8}")
     print(f"  {'1':<10}{t1['wall_s']:>10.1f}{t1['samples_per_s']:>12.0f}{1.0:>7.2f}x")
-    print(f"  {'2':<10}{t2['wall_s']:>10.1f}{t2['samples_per_s']:>12.0f}{t2['samples_per_s'] / t1['samples_per_s']:>7.2f}x")
+    ratio = t2["samples_per_s"] / t1["samples_per_s"]
+    print(f"  {'2':<10}{t2['wall_s']:>10.1f}{t2['samples_per_s']:>12.0f}{ratio:>7.2f}x")
     for n in (1, 2):
         lg = out[f"lag_{n}"]
         print(f"  lag at {lg['rate']:g} samples/s into {n} daemon(s): p50 {lg['p50_s']:.3f} s, p95 {lg['p95_s']:.3f} s "

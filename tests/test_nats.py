@@ -26,7 +26,8 @@ from monitor.apps.daemon import config as dconfig
 from monitor.apps.daemon.core import Daemon
 from monitor.apps.daemon.errors import DaemonConfigError
 from monitor.io.records import Sample
-from test_daemon import DaemonProcess, _key, _no_daemon_left_behind, _recorded, _toml, _wait  # noqa: F401 - a fixture
+from test_daemon import (DaemonProcess, _key, _no_daemon_left_behind, _recorded, _toml, _until,  # noqa: F401
+                         _wait)
 
 NATS = shutil.which("nats-server") or "/usr/sbin/nats-server"
 ROOT = Path(__file__).resolve().parents[1]
@@ -95,7 +96,8 @@ def _machine_stream(k_machine: int, n: int, t0: float, probes=("X", "Y"), dt=10.
     for k in range(n):
         t = t0 + k * dt
         for j, p in enumerate(probes):
-            rot = 8 * np.exp(2j * np.pi * k * dt / period) * (1 + 1e-4 * k) if k_machine % 2 == 0 and k * dt > 600 else 0
+            spiral = k_machine % 2 == 0 and k * dt > 600
+            rot = 8 * np.exp(2j * np.pi * k * dt / period) * (1 + 1e-4 * k) if spiral else 0
             z = (30 + rot) * np.exp(-0.5j * np.pi * j + 0.2j * k_machine) + 0.1 * (rng.normal() + 1j * rng.normal())
             s = Sample.from_phasor(t, p, z, 3600.0)
             out.append(Sample(s.t, p, s.amplitude_um_pp, 0.0 if s.phase_lag_deg >= 360.0 else s.phase_lag_deg, 3600.0))
@@ -137,7 +139,7 @@ async def _consumers(url, stream="SPIRALWATCH"):
 # =========================================================================== configuration
 
 
-def test_partition_is_a_stable_hash_and_every_machine_has_one_owner(tmp_path):
+def test_partition_is_a_stable_hash_and_every_machine_has_one_owner(tmp_path, capsys):
     names = [f"unit {k}" for k in range(200)]
     code = ("import json, sys; from monitor.apps.daemon.config import partition_of; "
             "print(json.dumps([partition_of(n, 3) for n in json.loads(sys.argv[1])]))")
@@ -157,6 +159,13 @@ def test_partition_is_a_stable_hash_and_every_machine_has_one_owner(tmp_path):
         assert cfg.checkpoint_dir == tmp_path / f"state{i}" and cfg.mcap.dir == tmp_path / f"rec{i}"
         shares.append({m.name for m in cfg.machines})
     assert shares[0].isdisjoint(shares[1]) and shares[0] | shares[1] == {f"M{k:02d}" for k in range(20)}
+    import monitor.cli.daemon  # noqa: F401 - registers the command
+    from monitor.cli import main
+
+    assert main(["daemon", "--config", str(tmp_path / "daemon.toml"), "--partition", "1/2", "--check", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["partition"] == [1, 2] and out["fleet_machines"] == 20 and out["sources"]["nats"]["stream"] == "SPIRALWATCH"
+    assert {m["name"] for m in out["machines"]} == shares[1]
     owns = dconfig.load_config(_toml(tmp_path, text.replace('partition = "0 of 2"', 'owns = ["M03", "M07"]')))
     assert [m.name for m in owns.machines] == ["M03", "M07"]
     for bad, match in ((('"0 of 2"', '"2 of 2"'), r"partition = '2 of 2': need 0 <= i < N"),
@@ -203,20 +212,12 @@ def _inproc(tmp_path, url, site, extra="", machines=("TG1",)):
     return dconfig.load_config(_toml(tmp_path, text))
 
 
-async def _until(fn, timeout=20.0, what="condition"):
-    t_end = time.monotonic() + timeout
-    while time.monotonic() < t_end:
-        if fn():
-            return
-        await asyncio.sleep(0.02)
-    raise AssertionError(f"timed out waiting for {what}")
-
-
 def test_acked_once_durable_duplicates_and_malformed_are_counted_results_published(tmp_path, nats_url):
     import nats
 
     site = "unit"
-    cfg = _inproc(tmp_path, nats_url, site, extra="publish_results = true\nresults_interval_s = 50.0\n")
+    cfg = _inproc(tmp_path, nats_url, site, extra="publish_results = true\nresults_interval_s = 50.0\n"
+                                                "batch = 16\nmax_in_flight = 7\n")  # small: the bound is exercised
     t0 = time.time() - 86400
     samples = _machine_stream(0, 150, t0)
     subj = f"spiralwatch.{site}.TG1.samples"
@@ -240,10 +241,11 @@ def test_acked_once_durable_duplicates_and_malformed_are_counted_results_publish
         src = d.sources[0]
         await _publish(nats_url, junk[3:] + items[:120] + junk[:3] + resent + items[120:])
         mr = d.machines["TG1"]
-        await _until(lambda: mr.accepted == len(samples) and src.acked == src.received == len(items) + 8, what="all")
+        await _until(lambda: mr.accepted == len(samples) and src.acked == src.received == len(items) + 8, 20.0,
+                     "everything processed and acknowledged")
         assert mr.sink.durable == len(samples)
         st = d.health()[1]["sources"]["nats"]
-        assert st["rejects"] == 7 and st["waiting_ack"] == 0
+        assert st["rejects"] == 7 and st["waiting_ack"] == 0 and st["in_flight"] == 0 and 0 < st["in_flight_max"] <= 7
         assert d.rejected == {"invalid json": 1, "not an object": 1, "malformed message": 1, "duplicate": 4}
         info = (await _consumers(nats_url))[f"{site}_TG1"]
         assert info.num_ack_pending == 0 and info.num_pending == 0  # the rejects were acknowledged too
@@ -285,18 +287,18 @@ def test_broker_down_while_running_is_counted_and_retried_nothing_lost(tmp_path,
             src = d.sources[0]
             mr = d.machines["TG1"]
             await _publish(srv.url, items[:100])
-            await _until(lambda: mr.accepted == 100, what="the first 100")
+            await _until(timeout=20.0, fn=lambda: mr.accepted == 100, what="the first 100")
             srv.stop()
-            await _until(lambda: not src.connected and src.errors >= 1, what="the loss to be seen")
+            await _until(timeout=20.0, fn=lambda: not src.connected and src.errors >= 1, what="the loss to be seen")
             status, body = d.health()
             assert status == "degraded" and "nats" in body["problem"]
             await asyncio.sleep(1.5)  # retries against a closed port, backed off
             errors_down = src.errors
             assert errors_down >= 2 and src.restarts >= 2
             srv.start()
-            await _until(lambda: src.connected, what="the reconnection")
+            await _until(timeout=20.0, fn=lambda: src.connected, what="the reconnection")
             await _publish(srv.url, items[100:])
-            await _until(lambda: mr.accepted == len(samples), what="the rest")
+            await _until(timeout=20.0, fn=lambda: mr.accepted == len(samples), what="the rest")
             assert d.health()[0] == "ok" and d.health()[1]["sources"]["nats"]["errors"] == errors_down
             await d.shutdown()
 

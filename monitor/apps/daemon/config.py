@@ -123,6 +123,7 @@ class NatsConfig:
     fetch_timeout_s: float = 1.0
     ack_wait_s: float = 30.0
     max_ack_pending: int = 20000
+    max_in_flight: int = 5000  # messages fetched and not yet processed (all machines)
     connect_timeout_s: float = 3.0
     publish_results: bool = False  # estimates, states, alarms to spiralwatch.<site>.<machine>.results.<kind>
     results_interval_s: float = 1.0  # at most one estimate per machine per interval

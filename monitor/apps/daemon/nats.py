@@ -91,6 +91,10 @@ class NatsSource(Source):
         self._out: list = []  # (subject, bytes) results waiting to be published
         self._pub_task = None
         self._next_estimate: dict[str, float] = {}
+        self.in_flight = 0  # messages fetched and not yet processed
+        self._reserved = 0  # places held by fetches under way
+        self.in_flight_max = 0
+        self._room = asyncio.Event()
 
     # ------------------------------------------------------------------ connection
 
@@ -171,7 +175,8 @@ class NatsSource(Source):
 
     def status(self) -> dict:
         return {**super().status(), "url": self.cfg.url, "received": self.received, "redelivered": self.redelivered,
-                "acked": self.acked, "waiting_ack": sum(len(v) for v in self.processed.values()),
+                "acked": self.acked, "in_flight": self.in_flight, "in_flight_max": self.in_flight_max,
+                "waiting_ack": sum(len(v) for v in self.processed.values()),
                 "results_published": self.published}
 
     # ------------------------------------------------------------------ reading
@@ -208,13 +213,29 @@ class NatsSource(Source):
         cfg, d = self.cfg, self.daemon
         maxlen = d.limits.max_line_bytes
         loads = json.loads
+        idle = False
         while True:
+            # in flight (fetched, not yet processed) at most max_in_flight: a message waits in the
+            # ingest queue seconds, not ack_wait_s (it would be delivered again); an idle machine
+            # long-polls for one message and holds one place
+            while self.in_flight + self._reserved >= cfg.max_in_flight:
+                self._room.clear()
+                await self._room.wait()
+            n = 1 if idle else min(cfg.batch, cfg.max_in_flight - self.in_flight - self._reserved)
+            self._reserved += n
             try:
-                msgs = await sub.fetch(cfg.batch, timeout=cfg.fetch_timeout_s)
+                msgs = await sub.fetch(n, timeout=cfg.fetch_timeout_s)
             except nats.errors.TimeoutError:
+                msgs = []
+            finally:
+                self._reserved -= n
+            idle = not msgs
+            if not msgs:
                 if self.lost.is_set():
                     return
                 continue
+            self.in_flight += len(msgs)  # given back by _processed
+            self.in_flight_max = max(self.in_flight_max, self.in_flight)
             items, replies = [], []
             origin = f"nats {machine}"
             for m in msgs:
@@ -242,11 +263,17 @@ class NatsSource(Source):
                     continue
                 items.append(obj)
             self.delivered(items)
-            await d.submit(items, origin, ack=lambda r=replies, n=machine: self._processed(n, r), source=self)
+            try:
+                await d.submit(items, origin, ack=lambda r=replies, n=machine: self._processed(n, r), source=self)
+            except asyncio.CancelledError:  # not queued: never processed here, delivered again
+                self.in_flight -= len(msgs)
+                raise
 
     def _processed(self, machine: str, replies: list) -> None:
         """Called by the consumer once the batch is processed: acknowledged at the next flush."""
         self.processed.setdefault(machine, []).extend(replies)
+        self.in_flight -= len(replies)
+        self._room.set()  # the fetches waiting for room try again
 
     def on_flush(self) -> None:
         """The sinks were flushed: acknowledge what was processed before (module docstring)."""
