@@ -164,7 +164,8 @@ def test_partition_is_a_stable_hash_and_every_machine_has_one_owner(tmp_path, ca
 
     assert main(["daemon", "--config", str(tmp_path / "daemon.toml"), "--partition", "1/2", "--check", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert out["partition"] == [1, 2] and out["fleet_machines"] == 20 and out["sources"]["nats"]["stream"] == "SPIRALWATCH"
+    assert out["partition"] == [1, 2] and out["fleet_machines"] == 20
+    assert out["sources"]["nats"]["stream"] == "SPIRALWATCH"
     assert {m["name"] for m in out["machines"]} == shares[1]
     owns = dconfig.load_config(_toml(tmp_path, text.replace('partition = "0 of 2"', 'owns = ["M03", "M07"]')))
     assert [m.name for m in owns.machines] == ["M03", "M07"]
