@@ -3,7 +3,8 @@
 One asyncio event loop runs everything (docs/daemon.md has the configuration and the
 operating rules)::
 
-    sources (TCP JSON lines, OPC UA, tailed CSV/MCAP)   sources.py, tcp.py, opcua.py, tail.py
+    sources (TCP JSON lines, OPC UA, tailed CSV/MCAP, NATS JetStream)   sources.py, tcp.py, opcua.py, tail.py,
+                                                                          nats.py
         -> submit(batch)  --bounded queue-->  consumer:
              validate (reasons counted)  -> per-machine tracker (TrackerAdapter)   ingest.py
                                          -> rolling MCAP per machine, rerun, alarms  outputs.py
