@@ -219,6 +219,9 @@ class AssessMixin:
         frozen = self._frozen
         names = tuple(self._probes[:n])
         pos = np.array([complex(x[4 * j], x[4 * j + 1]) for j in range(n)])
+        if self._spd.active and self._win.speed and self._win.speed[-1][0]:
+            w_now = self._win.speed[-1][1]  # the filter carries the vector at the reference speed
+            pos = pos + np.array([self._spd.correction(j, w_now) for j in range(n)])
         noise = np.array(self._snap_noise[:n] + [math.sqrt(self._sigma2(j)) for j in range(len(self._snap_noise), n)])
         onset = self._reg["onset"] if self._reg is not None else self._t_x
         gap_s = float(self._gap[1]) if self._gap is not None else 0.0

@@ -46,6 +46,8 @@ from scipy.special import gammaincc
 
 from spiralwatch_errors import ModelError
 
+from .projection import _Problem, _clip, _fisher_cov, _gauss_newton, dphi, phi  # noqa: F401 (phi, dphi public here)
+
 __all__ = ["BatchFit", "DriftFit", "WindowFit", "fit_drift", "fit_spiral", "fit_window", "lambda_grid",
            "noise_sigma", "phi", "dphi", "profile_onset", "refine_onset", "reframe", "screen"]
 
@@ -56,28 +58,6 @@ def _ro(a):
     a = np.array(a, copy=True)
     a.setflags(write=False)
     return a
-
-
-# --------------------------------------------------------------------------- model functions
-
-
-def phi(lam, tau):
-    """phi(lambda, tau) = (exp(lambda tau) - 1) / lambda, = tau at lambda = 0 (s)."""
-    x = lam * tau
-    small = np.abs(x) < 1e-8
-    xs = np.where(small, 1.0, x)
-    e1 = np.where(small, 1.0 + 0.5 * x, np.expm1(xs) / xs)
-    return tau * e1
-
-
-def dphi(lam, tau):
-    """d phi / d lambda = tau^2 E2(lambda tau), E2(x) = (x e^x - e^x + 1) / x^2 (s^2)."""
-    x = lam * tau
-    small = np.abs(x) < 0.02
-    xs = np.where(small, 1.0, x)
-    series = 0.5 + x * (1 / 3 + x * (1 / 8 + x * (1 / 30 + x * (1 / 144 + x / 840))))
-    e2 = np.where(small, series, (np.exp(xs) * (xs - 1.0) + 1.0) / (xs * xs))
-    return tau * tau * e2
 
 
 # --------------------------------------------------------------------------- noise
@@ -157,6 +137,8 @@ class WindowFit:
         Slow misfit power over the mean rotating power |b exp(lambda tau)|^2.
     misfit_um2 : ndarray (n,)
         Slow misfit power per probe (block means, less their noise), um^2.
+    d_x : ndarray complex (q, n) or None
+        Coefficients of the nuisance columns X (a speed basis), um per unit of x_q.
     iterations : int
     converged : bool
     """
@@ -178,6 +160,7 @@ class WindowFit:
     misfit_um2: np.ndarray
     iterations: int
     converged: bool
+    d_x: np.ndarray | None = None
 
     @property
     def var_lambda(self) -> float:
@@ -238,159 +221,7 @@ def lambda_grid(span_s, omega_max, omega_min=0.0, n_max=400):
     return np.array(out)
 
 
-class _Problem:
-    """The weighted cells of one window, onset fixed, with the lambda-free sums precomputed.
-
-    Cells are centred per probe (weighted mean) for conditioning; ``solve`` returns the
-    linear parameters for a lambda and, with ``grad``, the Gauss-Newton quantities, all
-    from per-probe sums (no residual array is formed in the iterations).
-    """
-
-    def __init__(self, T, Z, W, onset, shift=0.0):
-        self.W = W
-        # tau = max(t - onset, 0) - shift: the parameters refer to onset + shift
-        self.tau = np.where(W > 0, np.maximum(T - onset, 0.0) - shift, 0.0)
-        self.tmax = float(np.abs(self.tau).max()) if self.tau.size else 0.0
-        a = W.sum(0)
-        self.a = a
-        self.zc = np.where(a > 0, (W * Z).sum(0) / np.where(a > 0, a, 1.0), 0.0)
-        self.Z = np.where(W > 0, Z - self.zc, 0.0)
-        self.WZ = W * self.Z
-        self.r1 = self.WZ.sum(0)
-        self.zz = float((self.WZ * self.Z.conj()).real.sum())
-
-    def basis(self, lam, grad=False):
-        """phi(lambda, tau) and, with grad, d phi / d lambda on the cells."""
-        tau = self.tau
-        if abs(lam) * self.tmax < 1e-3:
-            x = lam * tau
-            f = tau * (1 + x * (0.5 + x * (1 / 6 + x / 24)))
-            df = tau * tau * (0.5 + x * (1 / 3 + x * (1 / 8 + x / 30))) if grad else None
-            return f, df
-        E = np.exp(np.minimum((lam * tau).real, 600.0) + 1j * (lam * tau).imag)  # no overflow far back
-        f = (E - 1.0) / lam
-        df = (tau * E - f) / lam if grad else None
-        return f, df
-
-    def solve(self, lam, grad=False):
-        W, Z = self.W, self.Z
-        f, df = self.basis(lam, grad)
-        Wf = W * f
-        a, r1 = self.a, self.r1
-        bq = Wf.sum(0)
-        d = (Wf * f.conj()).real.sum(0)
-        r2 = (Wf.conj() * Z).sum(0)
-        det = a * d - (bq * bq.conj()).real
-        active = (det > 1e-9 * np.maximum(a * d, 1e-300)) & (d > 0)
-        sdet = np.where(active, det, 1.0)
-        p = np.where(active, (d * r1 - bq * r2) / sdet, r1 / np.where(a > 0, a, 1.0))
-        v = np.where(active, (a * r2 - bq.conj() * r1) / sdet, 0.0)
-        # at the LS solution rss = z^H W z - theta^H B^H W z
-        rss = max(self.zz - float((p.conj() * r1 + v.conj() * r2).real.sum()), 0.0)
-        out = {"lam": lam, "p": p, "v": v, "f": f, "rss": rss, "a": a, "bq": bq, "d": d, "det": sdet, "active": active}
-        if grad:
-            Wdf = W * df
-            u1 = Wdf.sum(0)  # sum w dphi
-            u2 = (Wdf * f.conj()).sum(0)  # sum w conj(phi) dphi
-            u3 = (Wdf.conj() * Z).sum(0)  # sum w conj(dphi) z
-            u4 = (Wdf.conj() * f).sum(0)  # sum w conj(dphi) phi
-            u5 = (Wdf * df.conj()).real.sum(0)  # sum w |dphi|^2
-            s1, s2 = v * u1, v * u2  # B^H W D with D = v dphi
-            num = complex(np.where(active, v.conj() * (u3 - p * u1.conj() - v * u4), 0.0).sum())
-            mdd = np.where(active, np.abs(v) ** 2 * u5, 0.0)
-            q = np.where(active, (d * np.abs(s1) ** 2 + a * np.abs(s2) ** 2 - 2 * (s1.conj() * bq * s2).real) / sdet, 0.0)
-            out.update(s1=s1, s2=s2, num=num, mll=float(mdd.sum()), den=float((mdd - q).sum()), df=df)
-        return out
-
-
-def _clip(lam, bounds):
-    """Clip lambda to the box bounds = (alpha_min, alpha_max, omega_max) (or (alpha_max, omega_max))."""
-    if len(bounds) == 2:
-        amin, amax, wmax = -bounds[0], bounds[0], bounds[1]
-    else:
-        amin, amax, wmax = bounds
-    return complex(min(max(lam.real, amin), amax), min(max(lam.imag, -wmax), wmax))
-
-
-def _gauss_newton(pr, lam, bounds, max_iter=40, tol=1e-2):
-    """Levenberg-damped Gauss-Newton on lambda (Kaufman's variable projection)."""
-    lam = _clip(complex(lam), bounds)
-    s = pr.solve(lam, grad=True)
-    mu = 0.0
-    it = 0
-    converged = False
-    while it < max_iter:
-        it += 1
-        if not s["den"] > 0:
-            break
-        step = s["num"] / s["den"]
-        accepted = False
-        for _ in range(12):
-            lam_new = _clip(lam + step / (1.0 + mu), bounds)
-            if lam_new == lam:
-                break
-            s_new = pr.solve(lam_new, grad=True)
-            if s_new["rss"] <= s["rss"]:
-                moved = abs(lam_new - lam)
-                lam, s = lam_new, s_new
-                mu = mu * 0.3
-                accepted = True
-                break
-            mu = max(1e-3, mu * 4.0) if mu else 1e-3
-        if not accepted:
-            converged = True  # no descent left: at a (possibly bounded) minimum
-            break
-        if moved * math.sqrt(max(s["den"], 0.0)) < tol:  # step small against the spread of lambda
-            converged = True
-            break
-    return s, it, converged
-
-
-def _fisher_cov(s, n):
-    """Complex covariance M^-1 of (p_j, v_j [active], lambda) from the sums of a solve.
-
-    M = J^H W J with J the derivatives of the model by p_j (1), v_j (phi) and lambda
-    (v_j dphi); probes without cells have no parameters.
-    """
-    a, bq, d, active = s["a"], s["bq"], s["d"], s["active"]
-    idx_p, idx_v = {}, {}
-    m = 0
-    for j in range(n):
-        if not a[j] > 0:
-            continue  # a probe without cells in the window has no parameters here
-        idx_p[j] = m
-        m += 1
-        if active[j]:
-            idx_v[j] = m
-            m += 1
-    il = m
-    m += 1
-    M = np.zeros((m, m), complex)
-    s1, s2 = s["s1"], s["s2"]
-    for j in idx_p:
-        ip = idx_p[j]
-        M[ip, ip] = a[j]
-        if active[j]:
-            iv = idx_v[j]
-            M[ip, iv] = bq[j]
-            M[iv, ip] = np.conj(bq[j])
-            M[iv, iv] = d[j]
-            M[ip, il] = s1[j]
-            M[il, ip] = np.conj(s1[j])
-            M[iv, il] = s2[j]
-            M[il, iv] = np.conj(s2[j])
-    M[il, il] = s["mll"]
-    if not M[il, il].real > 0:
-        M[il, il] = 1e-300  # lambda unidentified (no motion): a huge variance, not an error
-    dsc = np.sqrt(np.abs(np.diag(M)).clip(1e-300))
-    try:
-        cov = np.linalg.inv(M / np.outer(dsc, dsc)) / np.outer(dsc, dsc)
-    except np.linalg.LinAlgError:
-        cov = np.linalg.pinv(M / np.outer(dsc, dsc)) / np.outer(dsc, dsc)
-    return cov, idx_p, idx_v, il, m
-
-
-def fit_window(T, Z, W, *, onset, starts, bounds, n_blocks=16, p_significant=0.01, max_iter=25) -> WindowFit:
+def fit_window(T, Z, W, *, onset, starts, bounds, n_blocks=16, p_significant=0.01, max_iter=25, X=None) -> WindowFit:
     """Fit the kinematic spiral model to cells (rows = time bins, columns = probes).
 
     Parameters
@@ -407,12 +238,15 @@ def fit_window(T, Z, W, *, onset, starts, bounds, n_blocks=16, p_significant=0.0
         Starting values of lambda; all are refined, the best kept.
     bounds : (alpha_min, alpha_max, omega_max) or (alpha_max, omega_max)
         Box for lambda, 1/s and rad/s (the 2-tuple is symmetric in alpha).
+    X : ndarray (K, q) or None
+        Real nuisance columns, one value per row (a speed basis,
+        :mod:`monitor.tracking.speedterm`), profiled out exactly (:mod:`.projection`).
 
     Returns
     -------
     WindowFit
     """
-    pr = _Problem(T, Z, W, onset)
+    pr = _Problem(T, Z, W, onset, X=X)
     tau = pr.tau
     best = None
     total_it = 0
@@ -424,12 +258,12 @@ def fit_window(T, Z, W, *, onset, starts, bounds, n_blocks=16, p_significant=0.0
     s, converged = best
     lam, v, f, rss, active = s["lam"], s["v"], s["f"], s["rss"], s["active"]
     p = s["p"] + pr.zc
-    res = np.where(W > 0, pr.Z - s["p"] - v * f, 0.0)
+    res = pr.residual(s)
     n = Z.shape[1]
     cov, idx_p, idx_v, il, m = _fisher_cov(s, n)
     # ---- adequacy: cell chi2 and slow (block) chi2
     n_cells = int((W > 0).sum())
-    n_par = m
+    n_par = m + (0 if pr.X is None else pr.X.shape[1] * len(idx_p))
     chi2_red = rss / max(n_cells - n_par, 1)
     bchi, nterm, rbar, Wb = block_chi2(T, res, W, n_blocks)
     okb = Wb > 0
@@ -458,10 +292,11 @@ def fit_window(T, Z, W, *, onset, starts, bounds, n_blocks=16, p_significant=0.0
     return WindowFit(lam=complex(lam), onset=float(onset), t_ref=float(onset), p=p.astype(complex), v=v.astype(complex),
                      active=active.astype(bool), cov=cov, index={"p": idx_p, "v": idx_v, "lam": il}, rss=rss,
                      n_cells=n_cells, chi2_red=float(chi2_red), block_chi2_red=float(block_red),
-                     inflation=float(inflation), misfit_ratio=ratio, misfit_um2=mis_j, iterations=total_it, converged=bool(converged))
+                     inflation=float(inflation), misfit_ratio=ratio, misfit_um2=mis_j, iterations=total_it, converged=bool(converged),
+                     d_x=pr.nuisance(s))
 
 
-def reframe(T, Z, W, fit: WindowFit, t_ref: float) -> WindowFit:
+def reframe(T, Z, W, fit: WindowFit, t_ref: float, X=None) -> WindowFit:
     """The same fit with p, v and the covariance referred to ``t_ref`` (s).
 
     The Fisher matrix is rebuilt in the new parameters (p_j(t_ref), v_j(t_ref), lambda)
@@ -469,7 +304,7 @@ def reframe(T, Z, W, fit: WindowFit, t_ref: float) -> WindowFit:
     exp(lambda (t_ref - t_on)) is huge and the mapped covariance would be cancellation.
     """
     shift = max(t_ref - fit.onset, 0.0)
-    pr = _Problem(T, Z, W, fit.onset, shift=shift)
+    pr = _Problem(T, Z, W, fit.onset, shift=shift, X=X)
     s = pr.solve(fit.lam, grad=True)
     cov, idx_p, idx_v, il, m = _fisher_cov(s, Z.shape[1])
     return replace(fit, t_ref=float(fit.onset + shift), p=(s["p"] + pr.zc).astype(complex),
@@ -477,9 +312,9 @@ def reframe(T, Z, W, fit: WindowFit, t_ref: float) -> WindowFit:
                    index={"p": idx_p, "v": idx_v, "lam": il})
 
 
-def screen(grid, T, Z, W, onset, n_best=2):
+def screen(grid, T, Z, W, onset, n_best=2, X=None):
     """The ``n_best`` values of ``grid`` with the lowest RSS of the linear solve (no iterations)."""
-    pr = _Problem(T, Z, W, onset)
+    pr = _Problem(T, Z, W, onset, X=X)
     rss = np.array([pr.solve(complex(g))["rss"] for g in grid])
     return list(np.asarray(grid)[np.argsort(rss)[:n_best]])
 
@@ -498,7 +333,7 @@ def profile_onset(T, Z, W, candidates, *, starts, bounds, grid=None, n_grid_best
         # the first candidate starts from all ``starts``; the others from the best lambda so far
         st = list(starts) if best is None else [best.lam]
         if grid is not None:
-            st += screen(grid, T, Z, W, tc, n_grid_best)
+            st += screen(grid, T, Z, W, tc, n_grid_best, X=kw.get("X"))
         ft = fit_window(T, Z, W, onset=tc, starts=st, bounds=bounds, **kw)
         fits.append(ft)
         if best is None or ft.rss < best.rss:

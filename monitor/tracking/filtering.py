@@ -53,7 +53,7 @@ class FilterMixin:
                 return
             self._ekf_predict(tb)
             try:
-                self._ekf_update(tb, rows)
+                self._ekf_update(tb, rows, spd)
             except np.linalg.LinAlgError:
                 # a singular innovation covariance (a degenerate restart): restart from a refit
                 self._counts["filter_restarts"] = self._counts.get("filter_restarts", 0) + 1
@@ -216,14 +216,18 @@ class FilterMixin:
             self._ekf.step(dt, self._Q(dt))
             self._t_x = t
 
-    def _ekf_update(self, tb, rows):
+    def _ekf_update(self, tb, rows, speed=None):
         ekf = self._ekf
         probes = sorted(rows)
         deltas = [rows[j][1] - tb for j in probes]
         z = np.empty(2 * len(probes))
         Rd = np.empty(2 * len(probes))
+        spd = self._spd if self._spd.active and speed is not None else None
         for i, j in enumerate(probes):
             n, _, re, im = rows[j]
+            if spd is not None:  # the data less the speed term of the last refit
+                c = spd.correction(j, speed)
+                re, im = re - c.real, im - c.imag
             z[2 * i], z[2 * i + 1] = re, im
             Rd[2 * i] = Rd[2 * i + 1] = self._sigma2(j) / (2 * n)  # R: sigma^2 / (2 n) per component
         ekf.update(z, _H, _hx, R=np.diag(Rd), args=(probes, deltas), hx_args=(probes, deltas), residual=residual)

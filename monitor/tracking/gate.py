@@ -73,12 +73,12 @@ class GateMixin:
         elif what == "good":
             self._touch()
 
-    def _outlier(self, j, t, z):
+    def _outlier(self, j, t, z, spd=None):
         self._outl[j] += 1
         self._counts["outliers"] += 1
         self._seg_counts["outliers"] += 1
         pend = self._pending[j]
-        pend.append((t, z))
+        pend.append((t, z, spd))
         run = self.config.step_run
         if len(pend) < run:
             return
@@ -91,7 +91,8 @@ class GateMixin:
             return
         # consistent run: a straight line through the run explains it within the gate
         ts = np.array([p[0] for p in pend])
-        zs = np.array([p[1] for p in pend])
+        spd = self._spd if self._spd.active else None  # the run less the speed term, as the gate saw it
+        zs = np.array([p[1] - (spd.correction(j, p[2]) if spd is not None and p[2] is not None else 0j) for p in pend])
         tm = ts.mean()
         A = np.column_stack([np.ones_like(ts), ts - tm])
         coef = np.linalg.lstsq(A, zs, rcond=None)[0]
@@ -171,8 +172,8 @@ class GateMixin:
 
     def _pending_to_bin(self, k):
         """Move probe k's pending (gated) samples into the open bin as data."""
-        for (t, z) in self._pending[k]:
-            self._binr.add(k, t, z)
+        for (t, z, spd) in self._pending[k]:
+            self._binr.add(k, t, z, spd)
             self._outl[k] -= 1
             self._counts["outliers"] -= 1
             self._seg_counts["outliers"] -= 1
@@ -183,7 +184,7 @@ class GateMixin:
         t_first = self._pending[k][0][0] if self._pending[k] else self._t_last
         self._win.drop_probe(k)
         self._det.forget_probe(k)
-        zs = [z for (_, z) in self._pending[k]]
+        zs = [p[1] for p in self._pending[k]]
         z0 = sum(zs) / len(zs) if zs else self._pos(k)
         x, P = self._ekf.x, self._ekf.P
         i = 4 * k
@@ -200,7 +201,7 @@ class GateMixin:
         """All probes stepped at t_first: a fresh regime starts there; the gated samples are its data."""
         self._new_regime_at(t_first, reason="step")
         for k in stepped:
-            zs = [z for (_, z) in self._pending[k]]
+            zs = [p[1] for p in self._pending[k]]
             if zs:
                 z0 = sum(zs) / len(zs)
                 i = 4 * k

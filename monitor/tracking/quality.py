@@ -60,12 +60,13 @@ class ProbeQuality:
         return q
 
 
-def opposite_probes(T, Z, W, onset: float, lam: complex, threshold: float):
+def opposite_probes(T, Z, W, onset: float, lam: complex, threshold: float, X=None):
     """(forward, backward): the probes whose own rows prefer lambda, resp. conj(lambda),
     by a likelihood ratio 2 (RSS_other - RSS_own) above ``threshold`` (chi2, 2 dof).
 
     T, Z, W are the window's cells (rows x probes, W = n / sigma^2), ``onset`` the
-    fitted onset (s) and ``lam`` the fitted lambda with omega != 0 (1/s).
+    fitted onset (s) and ``lam`` the fitted lambda with omega != 0 (1/s); ``X`` the speed
+    columns of the fit (:mod:`monitor.tracking.speedterm`), if any.
     """
     fwd, bwd = [], []
     if lam.imag == 0:
@@ -73,7 +74,7 @@ def opposite_probes(T, Z, W, onset: float, lam: complex, threshold: float):
     for j in range(Z.shape[1]):
         if (W[:, j] > 0).sum() < 6:
             continue
-        pr = _Problem(T[:, j : j + 1], Z[:, j : j + 1], W[:, j : j + 1], onset)
+        pr = _Problem(T[:, j : j + 1], Z[:, j : j + 1], W[:, j : j + 1], onset, X=X)
         r_same = pr.solve(lam)["rss"]
         r_conj = pr.solve(lam.conjugate())["rss"]
         if 2.0 * (r_conj - r_same) > threshold:

@@ -20,6 +20,7 @@ import numpy as np
 from .batch import fit_drift, fit_window, lambda_grid, phi, profile_onset, refine_onset, reframe, screen
 from .ekf import _dphi1, _phi1, _psd, _real_cov
 from .quality import opposite_probes
+from .speedterm import SpeedTerm, speed_design
 from .states import CONFIRMED, STEADY, SUSPECTED
 
 _TINY_VAR = 1e-30  # variance of a frozen lambda (a steady vector): lambda is not estimated
@@ -108,7 +109,7 @@ class RegimeMixin:
         tb = self._win.t[k] if k < len(self._win.t) else t_start
         gaps = [g for g in self._reg.get("gaps", []) if g[1] > tb] if self._reg is not None else []
         self._win.drop_before(k)  # older rows are no longer fitted with the new regime
-        self._reg = new_regime(tb, self._nbins, len(self._win))
+        self._reg = new_regime(tb, self._nbins, len(self._win))  # the speed term (self._spd) carries over
         self._reg["gaps"] = gaps
         self._det.reset()
         # the filter restarts from its current positions with unknown velocities
@@ -136,6 +137,16 @@ class RegimeMixin:
         K = T.shape[0]
         s2 = np.array([self._sigma2(j) for j in range(n)])
         return T, Z, N / s2[None, :], K
+
+    def _speed_columns(self, t_from):
+        """(X, ref, scale) of the speed term for the rows from t_from on, or None while the
+        speed is steady there (:func:`monitor.tracking.speedterm.speed_design`)."""
+        k0 = bisect.bisect_left(self._win.t, t_from - 1e-9)
+        change, se = self._win.speed_change(k0)
+        if not change > 0:
+            return None
+        sp = self._win.speed[k0:]
+        return speed_design([s[1] for s in sp], [s[0] for s in sp], change, se)
 
     def _refit_due(self):
         """Geometric schedule: refit when the rows since the onset (moving regime) or since the
@@ -194,6 +205,8 @@ class RegimeMixin:
             # stretch is plenty, and keeps refits cheap after a long steady time
             t_from = max(t_from, reg["onset"] - max(2.0 * (t_end - reg["onset"]), 0.25 * cfg.min_period_s))
         T, Z, W, K = self._window_arrays(t_from)
+        des = self._speed_columns(t_from)
+        X = des[0] if des is not None else None
         drift = fit_drift(T, Z, W, t_ref=t_from)
         moving = drift.p_motion < cfg.motion_probability or drift.p_block < cfg.motion_probability
         if not self._noise_ready():
@@ -219,9 +232,9 @@ class RegimeMixin:
             u = np.array([1.0, 0.6, 0.36, 0.22, 0.13, 0.08])
             cand = list(t_end - u * span) + [h for h in reg["hints"] if reg["t_start"] <= h < t_end]
             cand = [c for c in cand if c <= last] or [reg["t_start"]]
-            fit = profile_onset(T, Z, W, cand, starts=starts, bounds=bounds, grid=grid, n_grid_best=2)
+            fit = profile_onset(T, Z, W, cand, starts=starts, bounds=bounds, grid=grid, n_grid_best=2, X=X)
             st0 = [complex(fit.lam.real, 0.0), 0j, complex(-1.0 / max(span, 1.0), 0.0), complex(-4.0 / max(span, 1.0))]
-            fit0 = profile_onset(T, Z, W, cand, starts=st0, bounds=bounds0)
+            fit0 = profile_onset(T, Z, W, cand, starts=st0, bounds=bounds0, X=X)
             reg["search"] = False
             reg["hints"] = []
             h = max(0.02 * (t_end - fit.onset), self._bin_s)
@@ -230,28 +243,28 @@ class RegimeMixin:
             lo = t_from
             on = min(max(reg["onset"], lo), last)
             if self._sm.state == STEADY:  # not yet locked on: also try the best of a coarse grid
-                starts += screen(lambda_grid(max(t_end - on, self._bin_s), cfg.omega_max, n_max=60), T, Z, W, on, 2)
+                starts += screen(lambda_grid(max(t_end - on, self._bin_s), cfg.omega_max, n_max=60), T, Z, W, on, 2, X=X)
             fit, reg["onset_h"] = refine_onset(T, Z, W, on, reg.get("onset_h") or self._bin_s, starts=starts,
-                                               bounds=bounds, lo=lo, hi=last, h_min=0.1 * self._bin_s)
+                                               bounds=bounds, lo=lo, hi=last, h_min=0.1 * self._bin_s, X=X)
             z_wald = abs(fit.lam.imag) / max(fit.std_omega, 1e-300)
             if z_wald > 3 * self._sm.thresholds[1] and fit.inflation == 1.0:
                 # far beyond the confirmation threshold with a good fit: the Wald statistic
                 # |omega| / std equals the likelihood ratio to a few percent, H0 is not refitted
-                self._set_fit(fit, z_wald, None, T, Z, W)
+                self._set_fit(fit, z_wald, None, T, Z, W, des)
                 return True
             if z_wald < 1.0:
                 # far below any threshold: no H0 fit (reporting the smaller Wald value can only
                 # delay a detection, never make one)
-                self._set_fit(fit, z_wald, None, T, Z, W)
+                self._set_fit(fit, z_wald, None, T, Z, W, des)
                 self._settled(fit, z_wald, t_end)
                 return True
             on0 = min(max(reg.get("onset0") or on, lo), last)
             st0 = [complex(*reg["lam0"])] if reg.get("lam0") else [complex(fit.lam.real, 0.0), 0j]
             fit0, reg["onset0_h"] = refine_onset(T, Z, W, on0, reg.get("onset0_h") or self._bin_s, starts=st0,
-                                                 bounds=bounds0, lo=lo, hi=last, h_min=0.1 * self._bin_s)
+                                                 bounds=bounds0, lo=lo, hi=last, h_min=0.1 * self._bin_s, X=X)
         infl = max(fit.inflation, 1.0)
         z_lr = math.sqrt(max(2.0 * (fit0.rss - fit.rss), 0.0) / infl)
-        self._set_fit(fit, z_lr, fit0, T, Z, W)
+        self._set_fit(fit, z_lr, fit0, T, Z, W, des)
         self._settled(fit, z_lr, t_end)
         return True
 
@@ -302,14 +315,20 @@ class RegimeMixin:
         if fc is None or not reg["moving"] or not reg.get("inflated"):
             return None
         cfg = self.config
-        fit, T, Z, W = fc
+        fit, T, Z, W, X = fc
         K = T.shape[0]
         rows_t = self._win.t[-K:]
         k_lo = bisect.bisect_right(rows_t, fit.onset) + 1  # the change comes after the onset
         k_hi = K - 4  # at least 4 rows for the separate fit
         if k_hi < k_lo:
             return None
-        res = np.where(W > 0, Z - fit.p[None, :] - fit.v[None, :] * phi(fit.lam, np.maximum(T - fit.onset, 0.0)), 0.0)
+        res = Z - fit.p[None, :] - fit.v[None, :] * phi(fit.lam, np.maximum(T - fit.onset, 0.0))
+        if X is not None:
+            res = res - X @ fit.d_x
+        res = np.where(W > 0, res, 0.0)
+
+        def xs(sl):  # the speed columns on a part of the rows, if they still vary there
+            return X[sl] if X is not None and X[sl].shape[0] > 2 and float(X[sl][:, 0].std()) > 0.05 else None
         r2 = (W * np.abs(res) ** 2).sum(axis=1)
         tail = np.cumsum(r2[::-1])[::-1]  # joint RSS from row k on
         cnt = np.cumsum((W > 0)[::-1], axis=0)[::-1]  # cells per probe from row k on
@@ -323,7 +342,7 @@ class RegimeMixin:
                 t_on = min(float(rows_t[k]), float(Tp[Wp > 0].min()))
                 span = max(rows_t[-1] - t_on, self._bin_s)
                 starts = [fit.lam, complex(-2.0 / span, 0.0)] + [f.lam for f in post.values()][-1:]
-                post[k] = fit_window(Tp, Zp, Wp, onset=t_on, starts=starts, bounds=bounds)
+                post[k] = fit_window(Tp, Zp, Wp, onset=t_on, starts=starts, bounds=bounds, X=xs(slice(k, None)))
             return post[k]
 
         def lower(k):  # test: the bound with the joint fit kept before k, over its threshold
@@ -339,7 +358,7 @@ class RegimeMixin:
         def gain(k):  # dating: the full ratio, the rows before k refitted too (onset kept)
             if k not in full:
                 f = sep(k)
-                pre = fit_window(T[:k], Z[:k], W[:k], onset=fit.onset, starts=[fit.lam], bounds=bounds)
+                pre = fit_window(T[:k], Z[:k], W[:k], onset=fit.onset, starts=[fit.lam], bounds=bounds, X=xs(slice(None, k)))
                 full[k] = (tail[0] - pre.rss - f.rss) / max(f.inflation, pre.inflation, 1.0)
             return full[k]
 
@@ -369,9 +388,11 @@ class RegimeMixin:
             return None
         return t_best
 
-    def _set_fit(self, fit, z, fit0, T, Z, W):
+    def _set_fit(self, fit, z, fit0, T, Z, W, des=None):
         reg = self._reg
-        self._fit_cache = (fit, T, Z, W)
+        X = des[0] if des is not None else None
+        self._fit_cache = (fit, T, Z, W, X)
+        self._spd = SpeedTerm.from_fit(des[1], des[2], fit.d_x) if des is not None else SpeedTerm()
         reg["prev_sign"] = reg.get("sign", 0)
         reg["sign"] = 1 if fit.lam.imag > 0 else -1
         reg["post_at_refit"] = len(self._win.t) - bisect.bisect_left(self._win.t, fit.onset)
@@ -384,10 +405,10 @@ class RegimeMixin:
                    adequate=fit.misfit_ratio <= self.config.max_misfit, z_lr=z)
         if fit0 is not None:
             reg.update(lam0=[fit0.lam.real, 0.0], onset0=fit0.onset)
-        self._from_fit(reframe(T, Z, W, fit, self._t_x))
-        self._check_directions(fit, T, Z, W)
+        self._from_fit(reframe(T, Z, W, fit, self._t_x, X=X))
+        self._check_directions(fit, T, Z, W, X)
 
-    def _check_directions(self, fit, T, Z, W):
+    def _check_directions(self, fit, T, Z, W, X=None):
         """Probes of one section turning opposite ways (:func:`monitor.tracking.quality.
         opposite_probes`) raise a ``data`` alarm, once per segment."""
         cfg = self.config
@@ -395,7 +416,7 @@ class RegimeMixin:
         if (T.shape[1] < 2 or self._flags.get("directions") or abs(om) < math.pi / cfg.max_period_s
                 or abs(om) * (self._win.t[-1] - fit.onset) < math.pi / 4):
             return
-        same, other = opposite_probes(T, Z, W, fit.onset, fit.lam, self._sm._chi2(cfg.p_suspect, 2))
+        same, other = opposite_probes(T, Z, W, fit.onset, fit.lam, self._sm._chi2(cfg.p_suspect, 2), X=X)
         if not (same and other):
             return
         self._flags["directions"] = True
@@ -431,6 +452,7 @@ class RegimeMixin:
         Pn[-2, -2] = Pn[-1, -1] = _TINY_VAR
         self._ekf.x, self._ekf.P = xn, _psd(Pn)
         self._frozen = True
+        self._spd = SpeedTerm()  # a straight line through the raw data
 
     def _from_fit(self, fit):
         """Restart the filter from a window fit: state and covariance at the last bin."""

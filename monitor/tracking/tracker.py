@@ -48,6 +48,7 @@ from .gate import GateMixin
 from .noise import NoiseEstimator
 from .quality import ProbeQuality
 from .regime import RegimeMixin
+from .speedterm import SpeedTerm
 from .results import ALARM_KINDS, Alarm, Forecast, SpiralEstimate, alarm_from_dict, estimate_from_dict
 from .states import CONFIRMED, STATES, STEADY, SUSPECTED, StateMachine
 from .window import Binner, Window
@@ -112,7 +113,7 @@ class SpiralTracker(GateMixin, FilterMixin, RegimeMixin, AssessMixin):
         self._reg = None
         self._sm = StateMachine(self.config)
         self._det = ChangeDetector(self.config.change_probability, n)
-        self._pending = [[] for _ in range(n)]  # gated samples (t, z) per probe
+        self._pending = [[] for _ in range(n)]  # gated samples (t, z, speed) per probe
         self._pending_step = None  # {"t": t_first, "stepped": [...], "clean": [...]}
         self._last_seen = [None] * n
         self._last_good = [None] * n  # last sample that passed the gate, per probe
@@ -128,6 +129,7 @@ class SpiralTracker(GateMixin, FilterMixin, RegimeMixin, AssessMixin):
         self._seg_counts = {"samples": 0, "outliers": 0, "rejected": 0}
         self._snap = dict(self._seg_counts)  # counts at the last state change (in the estimate)
         self._snap_noise = []
+        self._spd = SpeedTerm()  # the vector's dependence on the speed (last refit), per segment
 
     def _touch(self):
         """The state changed: the next estimate is rebuilt, with the counts as of now."""
@@ -225,11 +227,11 @@ class SpiralTracker(GateMixin, FilterMixin, RegimeMixin, AssessMixin):
         self._ne.update(j, t, z)  # every valid sample: the noise does not depend on the gate
         # ---- gate (only once the noise is known)
         if self._in_ekf[j] and self._ne.ready(j):
-            d2 = self._gate_d2(j, t, z)
+            d2 = self._gate_d2(j, t, z - self._spd.correction(j, spd) if self._spd.active else z)
             bad = d2 > self._gate
             self._quality(j, t, bad)
             if bad:
-                self._outlier(j, t, z)
+                self._outlier(j, t, z, spd)
                 return self.estimate
             self._last_good[j] = t
             if self._pending[j]:
@@ -334,14 +336,14 @@ class SpiralTracker(GateMixin, FilterMixin, RegimeMixin, AssessMixin):
             "bin": self._binr.to_dict(), "window": self._win.to_dict(n),
             "ekf": None if self._ekf is None else ekf_to_dict(self._ekf), "in_ekf": list(self._in_ekf),
             "t_x": self._t_x, "frozen": self._frozen, "reg": copy.deepcopy(self._reg), "sm": self._sm.to_dict(),
-            "det": self._det.to_dict(), "pending": [[[t, *cx(z)] for (t, z) in p] for p in self._pending],
+            "det": self._det.to_dict(), "pending": [[[t, *cx(z), w] for (t, z, w) in p] for p in self._pending],
             "pending_step": copy.deepcopy(self._pending_step), "last_seen": list(self._last_seen),
             "last_good": list(self._last_good), "forced_departure": self._forced_departure,
             "lost": list(self._lost), "dt_typ": self._dt_typ, "nbins": self._nbins,
             "forecast": copy.deepcopy(self._forecast), "held": None if self._held is None else self._held.to_dict(),
             "gap": copy.deepcopy(self._gap), "flags": dict(self._flags), "seg_counts": dict(self._seg_counts),
             "snap": dict(self._snap), "snap_noise": list(self._snap_noise), "alarms": [a.to_dict() for a in self._alarms],
-            "segments": [s.to_dict() for s in self._segments],
+            "segments": [s.to_dict() for s in self._segments], "speed_term": self._spd.to_dict(),
         }
 
     @classmethod
@@ -369,7 +371,7 @@ class SpiralTracker(GateMixin, FilterMixin, RegimeMixin, AssessMixin):
         tr._reg = copy.deepcopy(d["reg"])
         tr._sm = StateMachine.from_dict(tr.config, d["sm"])
         tr._det = ChangeDetector.from_dict(d["det"])
-        tr._pending = [[(t, complex(re, im)) for (t, re, im) in p] for p in d["pending"]]
+        tr._pending = [[(q[0], complex(q[1], q[2]), q[3] if len(q) > 3 else None) for q in p] for p in d["pending"]]
         tr._pending_step = copy.deepcopy(d["pending_step"])
         tr._last_seen = list(d["last_seen"])
         tr._last_good = list(d["last_good"])
@@ -387,6 +389,7 @@ class SpiralTracker(GateMixin, FilterMixin, RegimeMixin, AssessMixin):
         tr._snap_noise = list(d["snap_noise"])
         tr._alarms = [alarm_from_dict(a) for a in d["alarms"]]
         tr._segments = [estimate_from_dict(s) for s in d["segments"]]
+        tr._spd = SpeedTerm.from_dict(d.get("speed_term"))  # absent in version 2
         if tr._ekf is not None:
             tr._update_gates()
         return tr

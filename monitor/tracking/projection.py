@@ -1,0 +1,236 @@
+"""Variable projection core of the window fit: the kinematic spiral model's basis, the
+per-probe linear solve, Gauss-Newton on lambda and the Fisher matrix.
+
+    z_j(t) = p_j + v_j phi(lambda, tau) [+ sum_q d_jq x_q(t)],   tau = max(t - t_on, 0)
+
+For a given lambda the linear parameters are weighted least squares, probe by probe, from
+per-probe sums (:class:`_Problem`). The optional columns x_q (a speed basis, real, one
+value per row; :mod:`monitor.tracking.speedterm`) are nuisance terms profiled out exactly
+by the Frisch-Waugh-Lovell theorem: every weighted inner product <a, b> of the model's
+columns and data becomes <a, b> - (X^T W a)^H (X^T W X)^-1 (X^T W b), so the p_j, v_j,
+lambda, their Fisher matrix and the Gauss-Newton step are those of the full model with
+the d_jq eliminated (Golub & Pereyra 2003; Kaufman 1975).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = ["phi", "dphi"]
+
+
+def phi(lam, tau):
+    """phi(lambda, tau) = (exp(lambda tau) - 1) / lambda, = tau at lambda = 0 (s)."""
+    x = lam * tau
+    small = np.abs(x) < 1e-8
+    xs = np.where(small, 1.0, x)
+    e1 = np.where(small, 1.0 + 0.5 * x, np.expm1(xs) / xs)
+    return tau * e1
+
+
+def dphi(lam, tau):
+    """d phi / d lambda = tau^2 E2(lambda tau), E2(x) = (x e^x - e^x + 1) / x^2 (s^2)."""
+    x = lam * tau
+    small = np.abs(x) < 0.02
+    xs = np.where(small, 1.0, x)
+    series = 0.5 + x * (1 / 3 + x * (1 / 8 + x * (1 / 30 + x * (1 / 144 + x / 840))))
+    e2 = np.where(small, series, (np.exp(xs) * (xs - 1.0) + 1.0) / (xs * xs))
+    return tau * tau * e2
+
+
+class _Problem:
+    """The weighted cells of one window, onset fixed, with the lambda-free sums precomputed.
+
+    Cells are centred per probe (weighted mean) for conditioning; ``solve`` returns the
+    linear parameters for a lambda and, with ``grad``, the Gauss-Newton quantities, all
+    from per-probe sums (no residual array is formed in the iterations).
+    """
+
+    def __init__(self, T, Z, W, onset, shift=0.0, X=None):
+        self.W = W
+        # tau = max(t - onset, 0) - shift: the parameters refer to onset + shift
+        self.tau = np.where(W > 0, np.maximum(T - onset, 0.0) - shift, 0.0)
+        self.tmax = float(np.abs(self.tau).max()) if self.tau.size else 0.0
+        a = W.sum(0)
+        self.zc = np.where(a > 0, (W * Z).sum(0) / np.where(a > 0, a, 1.0), 0.0)
+        self.Z = np.where(W > 0, Z - self.zc, 0.0)
+        self.WZ = W * self.Z
+        self.r1 = self.WZ.sum(0)
+        self.zz = float((self.WZ * self.Z.conj()).real.sum())
+        self.X = None if X is None or X.shape[1] == 0 else np.asarray(X, float)
+        if self.X is not None:
+            # nuisance columns (K, q): G_j = X^T W_j X per probe, and the lambda-free projections
+            Xw = self.X[:, :, None] * W[:, None, :]  # (K, q, n)
+            G = np.einsum("kqn,kr->nqr", Xw, self.X)
+            self.Gi = np.linalg.pinv(G, hermitian=True)  # (n, q, q); 0 for a probe without cells
+            self.XW = Xw
+            self.g1 = Xw.sum(0)  # X^T W 1, (q, n)
+            self.gz = np.einsum("kqn,kn->qn", Xw, self.Z)  # X^T W z
+            c1 = self._cross(self.g1, self.g1).real
+            a = a - c1
+            self.r1 = self.r1 - self._cross(self.g1, self.gz)
+            self.zz = self.zz - float(self._cross(self.gz, self.gz).real.sum())
+        self.a = a
+
+    def _cross(self, ga, gb):
+        """(X^T W a)^H G^-1 (X^T W b) per probe, (n,): the part of <a, b> the nuisance columns explain."""
+        return np.einsum("qn,nqr,rn->n", ga.conj(), self.Gi, gb)
+
+    def nuisance(self, s):
+        """Coefficients d (q, n) of the nuisance columns at a solve ``s`` (None without them):
+        d = G^-1 X^T W (z - p - v phi)."""
+        if self.X is None:
+            return None
+        r = self.gz - self.g1 * s["p"] - np.einsum("kqn,kn->qn", self.XW, s["f"]) * s["v"]
+        return np.einsum("nqr,rn->qn", self.Gi, r)
+
+    def residual(self, s):
+        """Cell residuals z - p - v phi (- X d) of a solve, 0 on empty cells."""
+        res = self.Z - s["p"] - s["v"] * s["f"]
+        if self.X is not None:
+            res = res - self.X @ self.nuisance(s)
+        return np.where(self.W > 0, res, 0.0)
+
+    def basis(self, lam, grad=False):
+        """phi(lambda, tau) and, with grad, d phi / d lambda on the cells."""
+        tau = self.tau
+        if abs(lam) * self.tmax < 1e-3:
+            x = lam * tau
+            f = tau * (1 + x * (0.5 + x * (1 / 6 + x / 24)))
+            df = tau * tau * (0.5 + x * (1 / 3 + x * (1 / 8 + x / 30))) if grad else None
+            return f, df
+        E = np.exp(np.minimum((lam * tau).real, 600.0) + 1j * (lam * tau).imag)  # no overflow far back
+        f = (E - 1.0) / lam
+        df = (tau * E - f) / lam if grad else None
+        return f, df
+
+    def solve(self, lam, grad=False):
+        W, Z = self.W, self.Z
+        f, df = self.basis(lam, grad)
+        Wf = W * f
+        a, r1 = self.a, self.r1
+        bq = Wf.sum(0)
+        d = (Wf * f.conj()).real.sum(0)
+        r2 = (Wf.conj() * Z).sum(0)
+        if self.X is not None:
+            gf = np.einsum("kqn,kn->qn", self.XW, f)
+            bq = bq - self._cross(self.g1, gf)
+            d = d - self._cross(gf, gf).real
+            r2 = r2 - self._cross(gf, self.gz)
+        det = a * d - (bq * bq.conj()).real
+        active = (det > 1e-9 * np.maximum(a * d, 1e-300)) & (d > 0)
+        sdet = np.where(active, det, 1.0)
+        p = np.where(active, (d * r1 - bq * r2) / sdet, r1 / np.where(a > 0, a, 1.0))
+        v = np.where(active, (a * r2 - bq.conj() * r1) / sdet, 0.0)
+        # at the LS solution rss = z^H W z - theta^H B^H W z
+        rss = max(self.zz - float((p.conj() * r1 + v.conj() * r2).real.sum()), 0.0)
+        out = {"lam": lam, "p": p, "v": v, "f": f, "rss": rss, "a": a, "bq": bq, "d": d, "det": sdet, "active": active}
+        if grad:
+            Wdf = W * df
+            u1 = Wdf.sum(0)  # sum w dphi
+            u2 = (Wdf * f.conj()).sum(0)  # sum w conj(phi) dphi
+            u3 = (Wdf.conj() * Z).sum(0)  # sum w conj(dphi) z
+            u4 = (Wdf.conj() * f).sum(0)  # sum w conj(dphi) phi
+            u5 = (Wdf * df.conj()).real.sum(0)  # sum w |dphi|^2
+            if self.X is not None:
+                gd = np.einsum("kqn,kn->qn", self.XW, df)
+                u1 = u1 - self._cross(self.g1, gd)
+                u2 = u2 - self._cross(gf, gd)
+                u3 = u3 - self._cross(gd, self.gz)
+                u4 = u4 - self._cross(gd, gf)
+                u5 = u5 - self._cross(gd, gd).real
+            s1, s2 = v * u1, v * u2  # B^H W D with D = v dphi
+            num = complex(np.where(active, v.conj() * (u3 - p * u1.conj() - v * u4), 0.0).sum())
+            mdd = np.where(active, np.abs(v) ** 2 * u5, 0.0)
+            q = np.where(active, (d * np.abs(s1) ** 2 + a * np.abs(s2) ** 2 - 2 * (s1.conj() * bq * s2).real) / sdet, 0.0)
+            out.update(s1=s1, s2=s2, num=num, mll=float(mdd.sum()), den=float((mdd - q).sum()), df=df)
+        return out
+
+
+def _clip(lam, bounds):
+    """Clip lambda to the box bounds = (alpha_min, alpha_max, omega_max) (or (alpha_max, omega_max))."""
+    if len(bounds) == 2:
+        amin, amax, wmax = -bounds[0], bounds[0], bounds[1]
+    else:
+        amin, amax, wmax = bounds
+    return complex(min(max(lam.real, amin), amax), min(max(lam.imag, -wmax), wmax))
+
+
+def _gauss_newton(pr, lam, bounds, max_iter=40, tol=1e-2):
+    """Levenberg-damped Gauss-Newton on lambda (Kaufman's variable projection)."""
+    lam = _clip(complex(lam), bounds)
+    s = pr.solve(lam, grad=True)
+    mu = 0.0
+    it = 0
+    converged = False
+    while it < max_iter:
+        it += 1
+        if not s["den"] > 0:
+            break
+        step = s["num"] / s["den"]
+        accepted = False
+        for _ in range(12):
+            lam_new = _clip(lam + step / (1.0 + mu), bounds)
+            if lam_new == lam:
+                break
+            s_new = pr.solve(lam_new, grad=True)
+            if s_new["rss"] <= s["rss"]:
+                moved = abs(lam_new - lam)
+                lam, s = lam_new, s_new
+                mu = mu * 0.3
+                accepted = True
+                break
+            mu = max(1e-3, mu * 4.0) if mu else 1e-3
+        if not accepted:
+            converged = True  # no descent left: at a (possibly bounded) minimum
+            break
+        if moved * math.sqrt(max(s["den"], 0.0)) < tol:  # step small against the spread of lambda
+            converged = True
+            break
+    return s, it, converged
+
+
+def _fisher_cov(s, n):
+    """Complex covariance M^-1 of (p_j, v_j [active], lambda) from the sums of a solve.
+
+    M = J^H W J with J the derivatives of the model by p_j (1), v_j (phi) and lambda
+    (v_j dphi); probes without cells have no parameters.
+    """
+    a, bq, d, active = s["a"], s["bq"], s["d"], s["active"]
+    idx_p, idx_v = {}, {}
+    m = 0
+    for j in range(n):
+        if not a[j] > 0:
+            continue  # a probe without cells in the window has no parameters here
+        idx_p[j] = m
+        m += 1
+        if active[j]:
+            idx_v[j] = m
+            m += 1
+    il = m
+    m += 1
+    M = np.zeros((m, m), complex)
+    s1, s2 = s["s1"], s["s2"]
+    for j in idx_p:
+        ip = idx_p[j]
+        M[ip, ip] = a[j]
+        if active[j]:
+            iv = idx_v[j]
+            M[ip, iv] = bq[j]
+            M[iv, ip] = np.conj(bq[j])
+            M[iv, iv] = d[j]
+            M[ip, il] = s1[j]
+            M[il, ip] = np.conj(s1[j])
+            M[iv, il] = s2[j]
+            M[il, iv] = np.conj(s2[j])
+    M[il, il] = s["mll"]
+    if not M[il, il].real > 0:
+        M[il, il] = 1e-300  # lambda unidentified (no motion): a huge variance, not an error
+    dsc = np.sqrt(np.abs(np.diag(M)).clip(1e-300))
+    try:
+        cov = np.linalg.inv(M / np.outer(dsc, dsc)) / np.outer(dsc, dsc)
+    except np.linalg.LinAlgError:
+        cov = np.linalg.pinv(M / np.outer(dsc, dsc)) / np.outer(dsc, dsc)
+    return cov, idx_p, idx_v, il, m

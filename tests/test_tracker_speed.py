@@ -1,0 +1,149 @@
+"""The speed term of the tracker (monitor.tracking.speedterm, monitor.tracking.projection):
+a 1x vector that turns because the speed changes is not a hot spot (issue 12)."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from monitor.io.records import Sample
+from monitor.tracking.batch import fit_window
+from monitor.tracking.projection import _Problem
+from monitor.tracking.speedterm import SpeedTerm, speed_design
+from monitor.tracking.tracker import SpiralTracker, TrackerConfig
+
+T0 = 1.7e9
+
+
+def _cells(rng, K=80, n=3):
+    T = np.sort(rng.uniform(0, 3000, K))[:, None] * np.ones((1, n)) + rng.uniform(0, 5, (K, n))
+    W = rng.uniform(0.5, 2, (K, n))
+    W[rng.random((K, n)) < 0.2] = 0.0
+    X = np.column_stack([np.sin(T[:, 0] / 300), (T[:, 0] / 3000) ** 2])
+    return T, W, X
+
+
+def test_projected_solve_equals_least_squares_with_the_columns():
+    """Frisch-Waugh-Lovell: the solve with the nuisance columns profiled out gives the
+    p, v, residuals and RSS of the weighted least squares with [1, phi, X] per probe."""
+    rng = np.random.default_rng(1)
+    T, W, X = _cells(rng)
+    K, n = T.shape
+    Z = (rng.standard_normal((K, n)) + 1j * rng.standard_normal((K, n))) * 3 + 10
+    lam, onset = complex(-1e-4, 2e-3), 500.0
+    pr = _Problem(T, Z, W, onset, X=X)
+    s = pr.solve(lam, grad=True)
+    res = pr.residual(s)
+    for j in range(n):
+        ok = W[:, j] > 0
+        tau = np.maximum(T[:, j] - onset, 0)
+        A = np.column_stack([np.ones(K), (np.exp(lam * tau) - 1) / lam, X])[ok] * np.sqrt(W[ok, j])[:, None]
+        c, *_ = np.linalg.lstsq(A, Z[ok, j] * np.sqrt(W[ok, j]), rcond=None)
+        assert abs(c[0] - (s["p"][j] + pr.zc[j])) < 1e-10 * abs(c[0])
+        assert abs(c[1] - s["v"][j]) < 1e-10 * max(abs(c[1]), 1e-3)
+        np.testing.assert_allclose(pr.nuisance(s)[:, j], c[2:], rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(res[ok, j], Z[ok, j] - (A @ c) / np.sqrt(W[ok, j]), atol=1e-9)
+    assert s["rss"] == pytest.approx(float((W * np.abs(res) ** 2).sum()), rel=1e-10)
+
+
+def test_fit_window_separates_a_spiral_from_the_speed_term():
+    """Noiseless spiral plus a quadratic speed term: the fit with the speed columns
+    recovers lambda and the coefficients; without them it does not."""
+    rng = np.random.default_rng(2)
+    T, W, X = _cells(rng, K=160)
+    lam = complex(2e-5, 2 * math.pi / 2400)
+    onset = 400.0
+    p0 = np.array([20 + 5j, -10 + 3j, 4 - 8j])
+    b = np.array([3 + 1j, 2 - 2j, -1 + 2.5j])
+    d = np.array([[4 - 2j, 1 + 1j, -3 + 0j], [2 + 2j, -1 + 0j, 0.5 + 1j]])
+    Z = p0 + b * (np.exp(lam * np.maximum(T - onset, 0)) - 1) + X @ d
+    bounds = (-1e-2, 1e-2, 1e-2)
+    fit = fit_window(T, Z, W, onset=onset, starts=[complex(0, 2e-3)], bounds=bounds, X=X)
+    assert abs(fit.lam - lam) < 1e-9
+    np.testing.assert_allclose(fit.d_x, d, atol=1e-7)
+    plain = fit_window(T, Z, W, onset=onset, starts=[complex(0, 2e-3)], bounds=bounds)
+    assert abs(plain.lam - lam) > 1e-5 and plain.rss > 1e6 * fit.rss
+
+
+def test_speed_design_only_when_the_speed_moves():
+    sp = np.full(40, 3600.0)
+    assert speed_design(sp, np.ones(40), 0.3, 0.2) is None  # within its scatter
+    X, ref, scale = speed_design(3600.0 + np.linspace(0, 20, 40), np.ones(40), 20.0, 0.5)
+    assert X.shape == (40, 2) and ref == pytest.approx(3610.0) and scale == pytest.approx(10.0)
+    assert speed_design(3600.0 + np.linspace(0, 20, 10), np.ones(10), 20.0, 0.5)[0].shape == (10, 1)
+
+
+def test_speed_term_round_trip():
+    st = SpeedTerm.from_fit(3600.0, 10.0, np.array([[1 + 2j, 3 - 1j], [0.5j, 0.0]]))
+    st2 = SpeedTerm.from_dict(json.loads(json.dumps(st.to_dict())))
+    for j in range(2):
+        assert st2.correction(j, 3605.0) == st.correction(j, 3605.0)
+    assert st.correction(0, 3605.0) == pytest.approx((1 + 2j) * 0.5 + 0.5j * 0.25)
+    assert SpeedTerm.from_dict(None).correction(0, 3700.0) == 0j and not SpeedTerm().active
+
+
+def _resonance(W, Wn, zeta):
+    r = W / Wn
+    return r * r / (1.0 - r * r + 2j * zeta * r)
+
+
+def test_a_drift_inside_a_segment_through_a_sharp_mode_raises_no_rotation_alarm():
+    """3600 -> 3630 -> 3600 rpm at 20 rpm/min, four times, within one segment, next to a
+    mode at 3615 rpm (damping 0.01), 1.5 rpm of speed scatter: the vector swings along
+    arcs of its resonance circle."""
+    rng = np.random.default_rng(130)
+    rate, leg = 20.0 / 60.0, 90.0
+    t = np.cumsum(1.0 + 0.3 * rng.uniform(-1, 1, 8000))
+    t = t[t < 8 * leg + 7200.0]
+    ph = np.clip(t - 3600.0, 0.0, 8 * leg) / leg
+    W = 3600.0 + 30.0 * np.where(ph >= 8, 0.0, np.where(np.floor(ph) % 2 == 0, ph % 1.0, 1.0 - ph % 1.0))
+    assert rate * leg == pytest.approx(30.0)
+    U = np.array([25 * np.exp(1j), 18 * np.exp(2.5j)])
+    H = _resonance(W, 3615.0, 0.01)
+    Wm = W + 1.5 * rng.standard_normal(t.size)
+    tr = SpiralTracker(TrackerConfig())
+    for k in range(t.size):
+        for j in range(2):
+            z = 3 + U[j] * H[k] + 0.4 / math.sqrt(2) * complex(*rng.standard_normal(2))
+            tr.update(Sample.from_phasor(T0 + t[k], f"P{j}", z, float(Wm[k])))
+    kinds = [a.kind for a in tr.alarms]
+    assert "suspected" not in kinds and "confirmed" not in kinds
+    assert kinds.count("step") == 0
+
+
+def _spiral(speed_scatter, seed=4):
+    rng = np.random.default_rng(seed)
+    tr = SpiralTracker(TrackerConfig())
+    P, ts = 1800.0, 1800.0
+    lam = complex(0.0, 2 * math.pi / P)
+    for t in np.arange(0.0, ts + 0.6 * P, 2.0):
+        z = 40 + 6 * (np.exp(lam * max(t - ts, 0.0)) - 1) + 0.4 / math.sqrt(2) * complex(*rng.standard_normal(2))
+        tr.update(Sample.from_phasor(T0 + t, "X", z, 3600.0 + speed_scatter * rng.standard_normal()))
+    conf = [a for a in tr.alarms if a.kind == "confirmed"]
+    return (conf[0].t - T0 - ts) / P if conf else math.inf
+
+
+def test_a_spiral_at_constant_speed_is_confirmed_as_fast_with_a_scattered_speed_reading():
+    """The speed term stays off at a constant speed whose reading scatters (1.5 rpm):
+    the confirmation delay is the one with an exact speed."""
+    exact, noisy = _spiral(0.0), _spiral(1.5)
+    assert exact < 0.3
+    assert noisy == pytest.approx(exact, abs=0.02)
+
+
+def test_gated_samples_keep_their_speed():
+    """Samples held back by the gate and later used as data carry their speed into the
+    bin: the speed guard and the speed term see the speed exactly where the vector moved
+    fastest (they used to come without one)."""
+    tr = SpiralTracker(TrackerConfig(noise_um=0.3))
+    t = 0.0
+    for k in range(400):
+        t = 2.0 * k
+        tr.update(Sample.from_phasor(T0 + t, "X", 30 + 0.3 * math.sin(k), 3600.0))
+    for k in range(1, 40):  # the vector leaves quickly (gated out, then a departure)
+        tr.update(Sample.from_phasor(T0 + t + 2.0 * k, "X", 30 + 0.8 * k, 3610.0))
+    rows = [(sp, sum(c[0] for c in cells.values())) for sp, cells in zip(tr._win.speed, tr._win.cells)]
+    assert tr.counters["outliers"] < 39  # the run became data
+    assert all(sp[0] == n for sp, n in rows)
+    assert tr._win.speed[-1][1] == pytest.approx(3610.0)
