@@ -13,10 +13,11 @@ import cmath
 
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
+from scipy.linalg import inv as _inv
 
 from .packing import pack, unpack
 
-__all__ = ["SpiralEKF", "transition", "transition_jacobian", "residual"]
+__all__ = ["FastEKF", "SpiralEKF", "transition", "transition_jacobian", "residual"]
 
 # =========================================================================== filter mathematics
 
@@ -66,20 +67,31 @@ def transition_jacobian(x, dt, n):
     F2 = _dphi1(lam, dt)  # d phi / d lambda
     m = 4 * n + 2
     F = np.eye(m)
-    A1, A2 = _cm(F1), _cm(E)
     s = x[: 4 * n].reshape(n, 4)
     v = s[:, 2] + 1j * s[:, 3]
     dp = v * F2  # d p(t+dt) / d lambda
     dv = v * dt * E  # d v(t+dt) / d lambda
-    for j in range(n):
-        k = 4 * j
-        F[k : k + 2, k + 2 : k + 4] = A1
-        F[k + 2 : k + 4, k + 2 : k + 4] = A2
-        F[k : k + 2, m - 2] = dp[j].real, dp[j].imag  # d/d alpha
-        F[k : k + 2, m - 1] = -dp[j].imag, dp[j].real  # d/d omega = i d/d alpha
-        F[k + 2 : k + 4, m - 2] = dv[j].real, dv[j].imag
-        F[k + 2 : k + 4, m - 1] = -dv[j].imag, dv[j].real
+    k = _IDX4[n]
+    F[k, k + 2] = F[k + 1, k + 3] = F1.real  # dp/dv = phi (as a 2 x 2 real block)
+    F[k, k + 3], F[k + 1, k + 2] = -F1.imag, F1.imag
+    F[k + 2, k + 2] = F[k + 3, k + 3] = E.real  # dv/dv = e^(lambda dt)
+    F[k + 2, k + 3], F[k + 3, k + 2] = -E.imag, E.imag
+    F[k, m - 2], F[k + 1, m - 2] = dp.real, dp.imag  # d/d alpha
+    F[k, m - 1], F[k + 1, m - 1] = -dp.imag, dp.real  # d/d omega = i d/d alpha
+    F[k + 2, m - 2], F[k + 3, m - 2] = dv.real, dv.imag
+    F[k + 2, m - 1], F[k + 3, m - 1] = -dv.imag, dv.real
     return F
+
+
+class _Idx(dict):
+    """4 j for j < n, per n (cached index arrays of the probes' first state)."""
+
+    def __missing__(self, n):
+        self[n] = v = 4 * np.arange(n)
+        return v
+
+
+_IDX4 = _Idx()
 
 
 def residual(z, h):
@@ -139,6 +151,49 @@ class SpiralEKF(ExtendedKalmanFilter):
         self.predict()
 
 
+class FastEKF:
+    """The same filter as :class:`SpiralEKF` without filterpy's per-call overhead (deep
+    copies, scipy's checked inverse, full Q and R matrices): the tracker's hot path. The
+    equations are filterpy's, line by line (tests/test_tracker_ekf.py checks that both
+    agree to 1e-12; the only differences are exact: adding a diagonal Q or R, and K R as
+    a column scaling)::
+
+        predict:  F = df/dx(x),  x = f(x),  P = F P F^T + Q          (Q diagonal)
+        update:   S = H P H^T + R,  K = P H^T S^-1,  y = z - h(x),  x = x + K y,
+                  P = (I - K H) P (I - K H)^T + K R K^T               (Joseph form; R diagonal)
+    """
+
+    def __init__(self, n_probes: int):
+        self.n = n_probes
+        m = 4 * n_probes + 2
+        self.x = np.zeros(m)
+        self.P = np.eye(m)
+        self._I = np.eye(m)
+        self.y = self.S = None
+
+    def step(self, dt, q_diag):
+        """Predict over dt with the diagonal process noise ``q_diag``."""
+        F = transition_jacobian(self.x, dt, self.n)
+        self.x = transition(self.x, dt, self.n)
+        P = F @ self.P @ F.T
+        P[np.diag_indices_from(P)] += q_diag
+        self.P = P
+
+    def update(self, z, probes, deltas, r_diag):
+        """Update with the bin means z (Re, Im per probe in ``probes``) at t_b + deltas."""
+        H = _H(self.x, probes, deltas)
+        P = self.P
+        PHT = P @ H.T
+        S = H @ PHT
+        S[np.diag_indices_from(S)] += r_diag
+        K = PHT @ _inv(S, check_finite=False)  # filterpy's inverse (scipy), without its checks
+        self.S = S
+        self.y = residual(z, _hx(self.x, probes, deltas))
+        self.x = self.x + K @ self.y
+        I_KH = self._I - K @ H
+        self.P = I_KH @ P @ I_KH.T + (K * r_diag) @ K.T
+
+
 def _hx(x, probes, deltas):
     """h(x): bin means z_j at t_b + delta_j, z_j = p_j + phi(lambda, delta_j) v_j."""
     lam = complex(x[-2], x[-1])
@@ -169,12 +224,12 @@ def _H(x, probes, deltas):
     return H
 
 
-def ekf_to_dict(ekf: SpiralEKF) -> dict:
+def ekf_to_dict(ekf) -> dict:
     """x and P of the filter, exact (the rest of filterpy's attributes is per step)."""
     return {"n": ekf.n, "x": pack(ekf.x), "P": pack(ekf.P)}
 
 
-def ekf_from_dict(d: dict) -> SpiralEKF:
-    ekf = SpiralEKF(d["n"])
+def ekf_from_dict(d: dict) -> FastEKF:
+    ekf = FastEKF(d["n"])
     ekf.x, ekf.P = unpack(d["x"]), unpack(d["P"])
     return ekf

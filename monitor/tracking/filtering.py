@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from .ekf import _H, SpiralEKF, _hx, residual
+from .ekf import FastEKF
 from .regime import _TINY_VAR, new_regime
 
 
@@ -142,7 +142,7 @@ class FilterMixin:
 
     def _init_filter(self, tb, rows):
         n = len(self._probes)
-        self._ekf = SpiralEKF(n)
+        self._ekf = FastEKF(n)
         x = np.zeros(4 * n + 2)
         P = np.zeros((4 * n + 2, 4 * n + 2))
         for j in range(n):
@@ -181,7 +181,7 @@ class FilterMixin:
             i = 4 * j
             P[i, i] = P[i + 1, i + 1] = 1e4
             P[i + 2, i + 2] = P[i + 3, i + 3] = self._v_prior()
-        ekf = SpiralEKF(n)
+        ekf = FastEKF(n)
         ekf.x, ekf.P = x, P
         self._ekf = ekf
         while len(self._in_ekf) < n:
@@ -195,19 +195,19 @@ class FilterMixin:
         self._reg["rows_at_refit"] = 0
 
     def _Q(self, dt):
-        """Process noise: the configured random walks, plus a random walk of the positions
-        whose variance over a refit block equals the slow misfit of the last refit (a
-        vector the model does not describe is followed instead of being gated out)."""
+        """Process noise (the diagonal of Q): the configured random walks, plus a random
+        walk of the positions whose variance over a refit block equals the slow misfit of
+        the last refit (a vector the model does not describe is followed instead of being
+        gated out)."""
         cfg = self.config
-        m = self._ekf.x.size
-        Q = np.zeros((m, m))
+        Q = np.zeros(self._ekf.x.size)
         q = self._reg.get("q_walk") if self._reg is not None else None
         for j in range(self._ekf.n):
             qj = cfg.q_centre_um**2 + (q[j] if q and j < len(q) else 0.0)
             if qj > 0:
-                Q[4 * j, 4 * j] = Q[4 * j + 1, 4 * j + 1] = qj * dt / 2
+                Q[4 * j] = Q[4 * j + 1] = qj * dt / 2
         if cfg.q_lambda > 0 and not self._frozen:
-            Q[-2, -2] = Q[-1, -1] = cfg.q_lambda**2 * dt
+            Q[-2] = Q[-1] = cfg.q_lambda**2 * dt
         return Q
 
     def _ekf_predict(self, t):
@@ -230,12 +230,12 @@ class FilterMixin:
                 re, im = re - c.real, im - c.imag
             z[2 * i], z[2 * i + 1] = re, im
             Rd[2 * i] = Rd[2 * i + 1] = self._sigma2(j) / (2 * n)  # R: sigma^2 / (2 n) per component
-        ekf.update(z, _H, _hx, R=np.diag(Rd), args=(probes, deltas), hx_args=(probes, deltas), residual=residual)
+        ekf.update(z, probes, deltas, Rd)
         P = ekf.P
         ekf.P = 0.5 * (P + P.T)
         if not self._frozen:
             self._clip_lambda()
-        # whitened innovations for the departure detector (prior y and S from filterpy)
+        # whitened innovations for the departure detector (prior y and S of the update)
         y, S = ekf.y, ekf.S
         e = {}
         for i, j in enumerate(probes):
