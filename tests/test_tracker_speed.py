@@ -147,3 +147,18 @@ def test_gated_samples_keep_their_speed():
     assert tr.counters["outliers"] < 39  # the run became data
     assert all(sp[0] == n for sp, n in rows)
     assert tr._win.speed[-1][1] == pytest.approx(3610.0)
+
+
+def test_rss_of_many_lambdas_equals_one_solve_each():
+    """The vectorised screen (_Problem.rss_many) is the per-lambda solve, with and
+    without the speed columns."""
+    from monitor.tracking.batch import lambda_grid
+
+    rng = np.random.default_rng(3)
+    T, W, X = _cells(rng, K=120)
+    Z = (rng.standard_normal(T.shape) + 1j * rng.standard_normal(T.shape)) * 3 + 10
+    grid = np.r_[lambda_grid(3000.0, 0.01, n_max=60), 1e-9j]  # also one lambda on the series branch
+    for cols in (None, X):
+        pr = _Problem(T, Z, W, 500.0, X=cols)
+        one = np.array([pr.solve(complex(g))["rss"] for g in grid])
+        np.testing.assert_allclose(pr.rss_many(grid), one, rtol=1e-12)

@@ -315,7 +315,7 @@ def reframe(T, Z, W, fit: WindowFit, t_ref: float, X=None) -> WindowFit:
 def screen(grid, T, Z, W, onset, n_best=2, X=None):
     """The ``n_best`` values of ``grid`` with the lowest RSS of the linear solve (no iterations)."""
     pr = _Problem(T, Z, W, onset, X=X)
-    rss = np.array([pr.solve(complex(g))["rss"] for g in grid])
+    rss = pr.rss_many(grid)
     return list(np.asarray(grid)[np.argsort(rss)[:n_best]])
 
 

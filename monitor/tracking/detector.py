@@ -23,6 +23,8 @@ from .packing import pack, unpack
 
 SCALES = (4, 8, 16, 32, 64, 128, 256, 512, 1024)
 _BETA = np.array([1.0 - 1.0 / m for m in SCALES])
+_BETA2 = (_BETA * _BETA)[:, None]
+_SCALES = np.array(SCALES)
 
 
 class ChangeDetector:
@@ -56,11 +58,14 @@ class ChangeDetector:
 
     def push(self, e: dict):
         """One bin's whitened innovations {probe: complex}."""
+        self.push_arrays(np.fromiter(e.keys(), int, len(e)), np.fromiter(e.values(), complex, len(e)))
+
+    def push_arrays(self, probes, e):
+        """The same as :meth:`push` with the probes (int array, distinct) and their values."""
         self.S *= _BETA[:, None]
-        self.V *= (_BETA * _BETA)[:, None]
-        for j, v in e.items():
-            self.S[:, j] += v
-            self.V[:, j] += 1.0
+        self.V *= _BETA2
+        self.S[:, probes] += e[None, :]
+        self.V[:, probes] += 1.0
         self.rows += 1
 
     def test(self):
@@ -70,19 +75,21 @@ class ChangeDetector:
         longer than twice that (a longer one holds the same values as the shorter)."""
         if self.rows < 5:
             return False, None
-        best, back = 1.0, None
         ok = self.V > 1e-12
+        S = self.S
         with np.errstate(divide="ignore", invalid="ignore"):
-            T = np.where(ok, (self.S.real ** 2 + self.S.imag ** 2) / np.where(ok, self.V, 1.0), 0.0).sum(1)
+            T = np.where(ok, (S.real * S.real + S.imag * S.imag) / np.where(ok, self.V, 1.0), 0.0).sum(1)
         k = ok.sum(1)
-        for i, m in enumerate(SCALES):
-            if m > 2 * self.rows:
-                break
-            if k[i]:
-                r = T[i] / self.threshold(int(k[i]))
-                if r > best:
-                    best, back = r, min(m, self.rows)
-        return back is not None, back
+        use = (_SCALES <= 2 * self.rows) & (k > 0)
+        if not use.any():
+            return False, None
+        r = np.zeros(len(SCALES))
+        for i in np.flatnonzero(use):
+            r[i] = T[i] / self.threshold(int(k[i]))
+        i = int(np.argmax(r))  # the first of equal maxima, as the scan from short scales
+        if not r[i] > 1.0:
+            return False, None
+        return True, min(int(SCALES[i]), self.rows)
 
     # ---- checkpoint
     def to_dict(self) -> dict:

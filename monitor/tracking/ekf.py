@@ -71,27 +71,35 @@ def transition_jacobian(x, dt, n):
     v = s[:, 2] + 1j * s[:, 3]
     dp = v * F2  # d p(t+dt) / d lambda
     dv = v * dt * E  # d v(t+dt) / d lambda
-    k = _IDX4[n]
-    F[k, k + 2] = F[k + 1, k + 3] = F1.real  # dp/dv = phi (as a 2 x 2 real block)
-    F[k, k + 3], F[k + 1, k + 2] = -F1.imag, F1.imag
-    F[k + 2, k + 2] = F[k + 3, k + 3] = E.real  # dv/dv = e^(lambda dt)
-    F[k + 2, k + 3], F[k + 3, k + 2] = -E.imag, E.imag
-    F[k, m - 2], F[k + 1, m - 2] = dp.real, dp.imag  # d/d alpha
-    F[k, m - 1], F[k + 1, m - 1] = -dp.imag, dp.real  # d/d omega = i d/d alpha
-    F[k + 2, m - 2], F[k + 3, m - 2] = dv.real, dv.imag
-    F[k + 2, m - 1], F[k + 3, m - 1] = -dv.imag, dv.real
+    vals = np.empty((n, 16))  # per probe: the 16 entries of F that are not those of I (_JAC_IDX)
+    vals[:, 0] = vals[:, 1] = F1.real  # dp/dv = phi (a 2 x 2 real block of multiplication)
+    vals[:, 2], vals[:, 3] = -F1.imag, F1.imag
+    vals[:, 4] = vals[:, 5] = E.real  # dv/dv = e^(lambda dt)
+    vals[:, 6], vals[:, 7] = -E.imag, E.imag
+    vals[:, 8], vals[:, 9], vals[:, 10], vals[:, 11] = dp.real, dp.imag, -dp.imag, dp.real  # d/d alpha, d/d omega
+    vals[:, 12], vals[:, 13], vals[:, 14], vals[:, 15] = dv.real, dv.imag, -dv.imag, dv.real
+    F.flat[_JAC_IDX[n]] = vals.ravel()
     return F
 
 
-class _Idx(dict):
-    """4 j for j < n, per n (cached index arrays of the probes' first state)."""
+class _JacIdx(dict):
+    """Flat indices into F of the entries ``transition_jacobian`` sets, per n probes
+    (rows k..k+3 of probe j, k = 4 j; the last two columns are alpha and omega)."""
 
     def __missing__(self, n):
-        self[n] = v = 4 * np.arange(n)
+        m = 4 * n + 2
+        rc = []
+        for j in range(n):
+            k = 4 * j
+            rc += [(k, k + 2), (k + 1, k + 3), (k, k + 3), (k + 1, k + 2),
+                   (k + 2, k + 2), (k + 3, k + 3), (k + 2, k + 3), (k + 3, k + 2),
+                   (k, m - 2), (k + 1, m - 2), (k, m - 1), (k + 1, m - 1),
+                   (k + 2, m - 2), (k + 3, m - 2), (k + 2, m - 1), (k + 3, m - 1)]
+        self[n] = v = np.array([r * m + c for r, c in rc])
         return v
 
 
-_IDX4 = _Idx()
+_JAC_IDX = _JacIdx()
 
 
 def residual(z, h):
@@ -176,7 +184,7 @@ class FastEKF:
         F = transition_jacobian(self.x, dt, self.n)
         self.x = transition(self.x, dt, self.n)
         P = F @ self.P @ F.T
-        P[np.diag_indices_from(P)] += q_diag
+        P.flat[:: P.shape[0] + 1] += q_diag  # + Q (diagonal)
         self.P = P
 
     def update(self, z, probes, deltas, r_diag):
@@ -185,7 +193,7 @@ class FastEKF:
         P = self.P
         PHT = P @ H.T
         S = H @ PHT
-        S[np.diag_indices_from(S)] += r_diag
+        S.flat[:: S.shape[0] + 1] += r_diag  # + R (diagonal)
         K = PHT @ _inv(S, check_finite=False)  # filterpy's inverse (scipy), without its checks
         self.S = S
         self.y = residual(z, _hx(self.x, probes, deltas))

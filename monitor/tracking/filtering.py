@@ -235,17 +235,15 @@ class FilterMixin:
         ekf.P = 0.5 * (P + P.T)
         if not self._frozen:
             self._clip_lambda()
-        # whitened innovations for the departure detector (prior y and S of the update)
+        # whitened innovations for the departure detector (prior y and S of the update):
+        # e = L^-1 y per probe, L the Cholesky factor of its 2 x 2 block of S
         y, S = ekf.y, ekf.S
-        e = {}
-        for i, j in enumerate(probes):
-            s11, s12, s22 = S[2 * i, 2 * i], S[2 * i, 2 * i + 1], S[2 * i + 1, 2 * i + 1]
-            l11 = math.sqrt(max(s11, 1e-300))
-            l21 = s12 / l11
-            l22 = math.sqrt(max(s22 - l21 * l21, 1e-300))
-            e1 = y[2 * i] / l11
-            e[j] = complex(e1, (y[2 * i + 1] - l21 * e1) / l22)
-        self._det.push(e)
+        d = np.diagonal(S)
+        l11 = np.sqrt(np.maximum(d[0::2], 1e-300))
+        l21 = np.diagonal(S, 1)[0::2] / l11
+        l22 = np.sqrt(np.maximum(d[1::2] - l21 * l21, 1e-300))
+        e1 = y[0::2] / l11
+        self._det.push_arrays(np.array(probes), e1 + 1j * ((y[1::2] - l21 * e1) / l22))
 
     def _clip_lambda(self):
         x = self._ekf.x

@@ -106,6 +106,36 @@ class _Problem:
         df = (tau * E - f) / lam if grad else None
         return f, df
 
+    def rss_many(self, lams):
+        """The RSS of :meth:`solve` for each lambda of ``lams`` (no gradient), in one pass."""
+        lams = np.asarray(lams, complex)
+        tau = self.tau[None]
+        lt = lams[:, None, None] * tau
+        small = (np.abs(lams) * self.tmax < 1e-3)[:, None, None]
+        E = np.exp(np.minimum(lt.real, 600.0) + 1j * lt.imag)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            f = np.where(small, tau * (1 + lt * (0.5 + lt * (1 / 6 + lt / 24))),
+                         (E - 1.0) / np.where(lams == 0, 1.0, lams)[:, None, None])
+        W, Z = self.W[None], self.Z[None]
+        Wf = W * f
+        a, r1 = self.a[None], self.r1[None]
+        bq = Wf.sum(1)
+        d = (Wf * f.conj()).real.sum(1)
+        r2 = (Wf.conj() * Z).sum(1)
+        if self.X is not None:
+            gf = np.einsum("kqn,gkn->gqn", self.XW, f)
+            Gi = self.Gi
+            cr = lambda ga, gb: np.einsum("gqn,nqr,grn->gn", ga.conj(), Gi, gb)  # noqa: E731
+            g1 = np.broadcast_to(self.g1, gf.shape)
+            gz = np.broadcast_to(self.gz, gf.shape)
+            bq, d, r2 = bq - cr(g1, gf), d - cr(gf, gf).real, r2 - cr(gf, gz)
+        det = a * d - (bq * bq.conj()).real
+        active = (det > 1e-9 * np.maximum(a * d, 1e-300)) & (d > 0)
+        sdet = np.where(active, det, 1.0)
+        p = np.where(active, (d * r1 - bq * r2) / sdet, r1 / np.where(a > 0, a, 1.0))
+        v = np.where(active, (a * r2 - bq.conj() * r1) / sdet, 0.0)
+        return np.maximum(self.zz - (p.conj() * r1 + v.conj() * r2).real.sum(1), 0.0)
+
     def solve(self, lam, grad=False):
         W, Z = self.W, self.Z
         f, df = self.basis(lam, grad)

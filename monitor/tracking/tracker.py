@@ -100,7 +100,8 @@ class SpiralTracker(GateMixin, FilterMixin, RegimeMixin, AssessMixin):
         self._start_segment_state()
         self._version = 0
         self._est_cache = None
-        self._fit_cache = None  # (fit, T, Z, W) of the last moving refit; transient, used within one bin
+        self._fit_cache = None  # (fit, T, Z, W, X) of the last moving refit; transient, used within one bin
+        self._gap_thr = None  # (version, the dropout threshold of _gap_threshold), transient
 
     def _start_segment_state(self):
         n = len(self._probes)
@@ -214,7 +215,10 @@ class SpiralTracker(GateMixin, FilterMixin, RegimeMixin, AssessMixin):
         self._t_last = t
         ang = math.radians(ph)
         z = complex(0.5 * A * math.cos(ang), -0.5 * A * math.sin(ang))  # z = (A/2) exp(-i phi)
-        if self._ekf is not None and t_prev is not None and t - t_prev > self._gap_threshold():
+        gt = self._gap_thr
+        if gt is None or gt[0] != self._version:
+            gt = self._gap_thr = (self._version, self._gap_threshold())  # changes only with the state
+        if self._ekf is not None and t_prev is not None and t - t_prev > gt[1]:
             self._dropout(t_prev, t)
         # ---- bins
         if self._binr.due(t):
