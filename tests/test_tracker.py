@@ -258,7 +258,7 @@ def test_spiral_confirmed_with_direction(direction):
     assert abs(est.b_um[0] - tr["b"][0]) < 4 * est.b_std_um[0] + 0.2
 
 
-@pytest.mark.parametrize("growth,expect", [(2.0, "growing"), (0.5, "decaying"), (1.0, "limit circle")])
+@pytest.mark.parametrize("growth,expect", [(2.0, "growing"), (0.5, "decaying"), (1.0, "limit cycle")])
 def test_growth_classification(growth, expect):
     samples, tr = spiral(growth=growth, snr=25, dt=5, turns=1.6, seed=2)
     _, est = run(samples)

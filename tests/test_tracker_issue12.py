@@ -201,7 +201,7 @@ def test_confirmed_estimates_are_finite_and_the_growth_label_is_honest(growth):
                 elif e.growth == "decaying":
                     assert e.alpha_per_s + k * e.alpha_std < 0
                 else:
-                    assert e.growth in ("unknown", "limit circle")
+                    assert e.growth in ("unknown", "limit cycle")
         run(samples, check=check)
         assert labels
         wrong = "decaying" if growth > 1 else "growing"

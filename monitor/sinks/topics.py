@@ -9,7 +9,7 @@ script reads both:
 =============================== ================================= ====================================
 topic                           schema name (version)             message
 =============================== ================================= ====================================
-``/spiralwatch/estimate``       ``spiralwatch.SpiralEstimate`` 2  tracker estimate (SpiralEstimate.to_dict())
+``/spiralwatch/estimate``       ``spiralwatch.SpiralEstimate`` 3  tracker estimate (SpiralEstimate.to_dict())
                                                                   plus ``state_code`` and ``period_min``
 ``/spiralwatch/probe_estimate`` ``spiralwatch.ProbeEstimate`` 1   the same estimate, one message per probe,
                                                                   flat numbers (Foxglove Plot paths)
@@ -35,7 +35,7 @@ TOPIC_LOG = "/spiralwatch/log"
 TOPIC_DIAGNOSIS = "/spiralwatch/diagnosis"
 
 #: topic -> version of its messages (bumped when a message's layout changes)
-VERSIONS = {TOPIC_ESTIMATE: 2, TOPIC_PROBE_ESTIMATE: 1, TOPIC_STATE: 1, TOPIC_ALARMS: 1, TOPIC_DIAGNOSIS: 1}
+VERSIONS = {TOPIC_ESTIMATE: 3, TOPIC_PROBE_ESTIMATE: 1, TOPIC_STATE: 1, TOPIC_ALARMS: 1, TOPIC_DIAGNOSIS: 1}
 
 #: detection state -> number (a Foxglove Plot panel plots numbers, not strings)
 STATE_CODES = {"steady": 0, "rotation suspected": 1, "spiral confirmed": 2}
@@ -59,12 +59,17 @@ SCHEMAS = {
         "title": "spiralwatch.SpiralEstimate", "type": "object",
         "description": "Tracker estimate; complex values as [re, im] in um (0-peak phasor (A_pp/2) exp(-i lag)); "
                        "NaN as null. state_code: 0 steady, 1 rotation suspected, 2 spiral confirmed; period_min "
-                       "only while a spiral is confirmed (null otherwise).",
+                       "only while a spiral is confirmed (null otherwise). growth: none, unknown, growing, "
+                       "decaying or 'limit cycle' (version 3; 'limit circle' before); for a limit cycle "
+                       "limit_cycle_um_pp is the radius of the circle at each probe (um pp, 2 |z - c|) and "
+                       "limit_cycle_period_s its period (null otherwise).",
         "properties": {
             "version": _version(TOPIC_ESTIMATE), "t": {"type": "number"}, "state": {"type": "string"},
             "state_code": {"type": "integer"}, "period_min": _NUM,
             "direction": {"type": "string"}, "omega_rad_s": _NUM, "omega_std": _NUM, "period_s": _NUM,
-            "alpha_per_s": _NUM, "alpha_std": _NUM, "growth": {"type": "string"},
+            "alpha_per_s": _NUM, "alpha_std": _NUM,
+            "growth": {"enum": ["none", "unknown", "growing", "decaying", "limit cycle"]},
+            "limit_cycle_um_pp": {"type": "array", "items": _NUM}, "limit_cycle_period_s": _NUM,
             "probes": _STRINGS, "centre_um": _CPLX, "b_um": _CPLX,
             "rotating_um": _CPLX, "segment": {"type": "integer"}, "speed_rpm": {"type": "number"},
             "machine": _MACHINE,

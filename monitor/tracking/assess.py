@@ -20,6 +20,7 @@ from scipy.stats import norm as _norm
 from .ekf import _complex_cov
 from .quality import speed_moves
 from .results import Forecast, SpiralEstimate, _fi, _num, _ro
+from .limitcycle import LIMIT_CYCLE
 from .states import CONFIRMED, STEADY, Evidence
 
 
@@ -92,6 +93,9 @@ class AssessMixin:
         if self._sm.state == STEADY:
             self._forecast = None
             self._held = None
+            self._lc.reset()
+        elif self._sm.state == CONFIRMED:
+            self._last_turn()
         for kind, what in out:
             if not kind:
                 self._touch()
@@ -106,6 +110,18 @@ class AssessMixin:
             est = self.estimate  # the rotation to hold if the filter restarts
             if math.isfinite(est.period_s) and math.isfinite(est.omega_std):
                 self._held = est
+
+    def _last_turn(self):
+        """Growth from turn to turn and the limit cycle (:mod:`monitor.tracking.limitcycle`)."""
+        om = abs(self._ekf.x[-1]) if not self._frozen else 0.0
+        per = 2 * math.pi / om if om else (self._held.period_s if self._held is not None else math.nan)
+        self._lc.assess(self._t_x, self._ekf.n, per, kg=self._growth_quantile(), tol=self.config.limit_circle_tol)
+
+    def _growth_quantile(self):
+        kg = self._thr_cache.get("kg")
+        if kg is None:
+            kg = self._thr_cache["kg"] = float(_norm.isf((1 - self.config.growth_confidence) / 2))
+        return kg
 
     def _check_limit(self):
         cfg = self.config
@@ -208,6 +224,16 @@ class AssessMixin:
             return per if per <= 2 * self.config.max_period_s else None
         return None
 
+    def _limit_cycle_fields(self, growth, n):
+        """limit_cycle_um_pp (per probe) and limit_cycle_period_s of the estimate: NaN unless
+        the growth label is a limit cycle of the last turn's fit."""
+        lc = self._lc
+        if growth != LIMIT_CYCLE or lc.growth != LIMIT_CYCLE:
+            return {}
+        r = np.full(n, math.nan)
+        r[: min(n, len(lc.radius_um_pp))] = lc.radius_um_pp[:n]
+        return {"limit_cycle_um_pp": _ro(r), "limit_cycle_period_s": lc.turn_s}
+
     def _build_estimate(self):
         if self._ekf is None or self._seg is None:
             return None
@@ -254,15 +280,16 @@ class AssessMixin:
         lo_w, hi_w = abs(om) - 1.96 * sd_w, abs(om) + 1.96 * sd_w
         per_iv = (2 * math.pi / hi_w if hi_w > 0 else math.inf, 2 * math.pi / lo_w if lo_w > 0 else math.inf)
         gpt = math.exp(min(2 * math.pi * al / abs(om), 700.0)) if om else math.nan
-        kg = self._thr_cache.get("kg")
-        if kg is None:
-            kg = self._thr_cache["kg"] = float(_norm.isf((1 - cfg.growth_confidence) / 2))
+        kg = self._growth_quantile()
         # growth: a sign only once the interval of alpha excludes zero, and never from an alpha
         # held at its search bound (its covariance there says nothing)
         at_bound = al - kg * sd_a <= -cfg.alpha_max or al + kg * sd_a >= cfg.alpha_grow_max
         z_w, chi, turned, _ = self._stats()
+        lc = self._lc if self._sm.state == CONFIRMED and self._lc.growth is not None else None
         if self._sm.state == STEADY:
             growth = "none"
+        elif lc is not None:
+            growth = lc.growth  # the last turn's growth: a spiral that levelled off is a limit cycle
         elif at_bound or turned < 2 * math.pi * cfg.min_turn_growth:
             growth = "unknown"
         elif al - kg * sd_a > 0:
@@ -270,7 +297,7 @@ class AssessMixin:
         elif al + kg * sd_a < 0:
             growth = "decaying"
         elif om and abs(al) + kg * sd_a < math.log(1 + cfg.limit_circle_tol) * abs(om) / (2 * math.pi):
-            growth = "limit circle"
+            growth = LIMIT_CYCLE
         else:
             growth = "unknown"
         # complex covariance of u = (p_1, v_1, ..., lambda) from the real P, then the delta method
@@ -301,5 +328,6 @@ class AssessMixin:
             rotating_std_um=_ro(rstd), b_um=_ro(rot * shift), b_std_um=_ro(rstd * abs(shift)), t0=onset,
             turned_rad=turned, z_omega=z_w, rotating_chi2=chi, misfit_ratio=self._reg["misfit"], noise_um=_ro(noise),
             segment=self._seg["id"], speed_rpm=self._seg["speed_rpm"], n_samples=self._snap["samples"],
-            n_outliers=self._snap["outliers"], n_rejected=self._snap["rejected"], forecast=fc, gap_s=gap_s)
+            n_outliers=self._snap["outliers"], n_rejected=self._snap["rejected"], forecast=fc, gap_s=gap_s,
+            **self._limit_cycle_fields(growth, n))
         return est

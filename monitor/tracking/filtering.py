@@ -16,6 +16,7 @@ import numpy as np
 
 from .ekf import FastEKF
 from .regime import _TINY_VAR, new_regime
+from .states import CONFIRMED
 
 
 class FilterMixin:
@@ -60,6 +61,8 @@ class FilterMixin:
                 if not self._refit("singular"):
                     self._new_regime_at(tb, reason="singular")
         self._trim_window()
+        if self._sm.state == CONFIRMED:  # the limit-cycle stage's history (it outlives the regimes)
+            self._lc.add(tb, rows, self._sigma2, self._sm.confirmed_period)
         self._after_bin()
         self._check_probes(tb)
         self._update_gates()

@@ -79,8 +79,10 @@ class SpiralEstimate:
         Growth rate, 1/s; ``growth_per_turn`` = exp(2 pi alpha / |omega|).
     growth : str
         "growing" or "decaying" once the confidence interval of alpha excludes zero,
-        "limit circle" when it lies within the tolerance of zero, "unknown" otherwise (also
-        while alpha sits at its search bound), "none" for a steady vector.
+        "limit cycle" when it lies within the tolerance of zero (the amplitude levelled
+        off: once confirmed, judged on a fit of the last turn,
+        :mod:`monitor.tracking.limitcycle`), "unknown" otherwise (also while alpha sits at
+        its search bound), "none" for a steady vector.
     probes : tuple of str
     position_um : ndarray complex (n,)
         Filtered 1x vector z_j(t).
@@ -110,6 +112,15 @@ class SpiralEstimate:
     gap_s : float
         Length of the last dropout (no sample of any probe) in the segment, s (0 if none).
         The state holds through a dropout; the estimate is the filter's prediction.
+    limit_cycle_um_pp : ndarray (n,)
+        For ``growth == "limit cycle"``: the radius of the circle at each probe, 2 |r_j|
+        (um pp, the peak-to-peak orbit of the 1x vector about its centre), from the fit of
+        the last turn; NaN otherwise.
+    limit_cycle_period_s : float
+        The period on the limit cycle, s (that fit's); NaN unless a limit cycle.
+
+    The governing probe of a limit cycle is the one with the largest radius
+    (:attr:`limit_cycle_max_um_pp`).
     """
 
     t: float
@@ -145,6 +156,18 @@ class SpiralEstimate:
     n_rejected: int
     forecast: Forecast | None = None
     gap_s: float = 0.0
+    limit_cycle_um_pp: np.ndarray | None = None
+    limit_cycle_period_s: float = math.nan
+
+    def __post_init__(self):
+        if self.limit_cycle_um_pp is None:
+            object.__setattr__(self, "limit_cycle_um_pp", _ro(np.full(len(self.probes), math.nan)))
+
+    @property
+    def limit_cycle_max_um_pp(self) -> float:
+        """Radius of the limit cycle at its governing probe (the largest), um pp; NaN if none."""
+        r = np.asarray(self.limit_cycle_um_pp, float)
+        return float(np.nanmax(r)) if np.isfinite(r).any() else math.nan
 
     @property
     def omega_interval(self) -> tuple:
@@ -167,6 +190,8 @@ class SpiralEstimate:
             "segment": self.segment, "speed_rpm": self.speed_rpm, "n_samples": self.n_samples,
             "n_outliers": self.n_outliers, "n_rejected": self.n_rejected,
             "forecast": self.forecast.to_dict() if self.forecast is not None else None, "gap_s": self.gap_s,
+            "limit_cycle_um_pp": [_num(x) for x in self.limit_cycle_um_pp],
+            "limit_cycle_period_s": _num(self.limit_cycle_period_s),
         }
 
 
@@ -216,7 +241,9 @@ def estimate_from_dict(d):
         t0=d["t0"], turned_rad=_f(d["turned_rad"]), z_omega=_f(d["z_omega"]), rotating_chi2=_f(d["rotating_chi2"]),
         misfit_ratio=_f(d["misfit_ratio"]), noise_um=_ro(fa(d["noise_um"])), segment=d["segment"],
         speed_rpm=d["speed_rpm"], n_samples=d["n_samples"], n_outliers=d["n_outliers"], n_rejected=d["n_rejected"],
-        forecast=fc, gap_s=float(d.get("gap_s", 0.0)))
+        forecast=fc, gap_s=float(d.get("gap_s", 0.0)),
+        limit_cycle_um_pp=_ro([_f(x) for x in d["limit_cycle_um_pp"]]) if "limit_cycle_um_pp" in d else None,
+        limit_cycle_period_s=_f(d.get("limit_cycle_period_s")))
 
 
 def alarm_from_dict(d):

@@ -48,6 +48,7 @@ from .gate import GateMixin
 from .noise import NoiseEstimator
 from .quality import ProbeQuality
 from .regime import RegimeMixin
+from .limitcycle import LimitCycle
 from .speedterm import SpeedTerm
 from .results import ALARM_KINDS, Alarm, Forecast, SpiralEstimate, alarm_from_dict, estimate_from_dict
 from .states import CONFIRMED, STATES, STEADY, SUSPECTED, StateMachine
@@ -131,6 +132,7 @@ class SpiralTracker(GateMixin, FilterMixin, RegimeMixin, AssessMixin):
         self._snap = dict(self._seg_counts)  # counts at the last state change (in the estimate)
         self._snap_noise = []
         self._spd = SpeedTerm()  # the vector's dependence on the speed (last refit), per segment
+        self._lc = LimitCycle()  # growth over the last turn of a confirmed spiral, its limit cycle
 
     def _touch(self):
         """The state changed: the next estimate is rebuilt, with the counts as of now."""
@@ -348,6 +350,7 @@ class SpiralTracker(GateMixin, FilterMixin, RegimeMixin, AssessMixin):
             "gap": copy.deepcopy(self._gap), "flags": dict(self._flags), "seg_counts": dict(self._seg_counts),
             "snap": dict(self._snap), "snap_noise": list(self._snap_noise), "alarms": [a.to_dict() for a in self._alarms],
             "segments": [s.to_dict() for s in self._segments], "speed_term": self._spd.to_dict(),
+            "limit_cycle": self._lc.to_dict(),
         }
 
     @classmethod
@@ -394,6 +397,7 @@ class SpiralTracker(GateMixin, FilterMixin, RegimeMixin, AssessMixin):
         tr._alarms = [alarm_from_dict(a) for a in d["alarms"]]
         tr._segments = [estimate_from_dict(s) for s in d["segments"]]
         tr._spd = SpeedTerm.from_dict(d.get("speed_term"))  # absent in version 2
+        tr._lc = LimitCycle.from_dict(d.get("limit_cycle"))
         if tr._ekf is not None:
             tr._update_gates()
         return tr
