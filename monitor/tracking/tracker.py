@@ -58,8 +58,18 @@ __all__ = ["Alarm", "Forecast", "SpiralEstimate", "SpiralTracker", "TrackerConfi
            "ALARM_KINDS", "CONFIRMED", "STEADY", "SUSPECTED", "transition", "transition_jacobian"]
 
 SCHEMA = "spiralwatch.tracker/2"
-STATE_VERSION = 2
+STATE_VERSION = 3  # 3: the speed term and the limit-cycle stage (version 2 states read without them)
 _MAX_ALARMS = 10000
+
+
+def _copy(x):
+    """A deep copy of plain JSON values (dict, list, scalars): copy.deepcopy without its
+    memo and dispatch, which cost most of a checkpoint's encoding."""
+    if isinstance(x, dict):
+        return {k: _copy(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_copy(v) for v in x]
+    return x
 
 
 class SpiralTracker(GateMixin, FilterMixin, RegimeMixin, AssessMixin):
@@ -140,6 +150,12 @@ class SpiralTracker(GateMixin, FilterMixin, RegimeMixin, AssessMixin):
         self._snap = dict(self._seg_counts)
         n = self._ekf.n if self._ekf is not None else 0
         self._snap_noise = [math.sqrt(self._sigma2(j)) for j in range(n)]  # the estimate's noise, as of now
+
+    def _config_dict(self):
+        d = self._thr_cache.get("config")  # the configuration is frozen: its dict once
+        if d is None:
+            d = self._thr_cache["config"] = self.config.to_dict()
+        return _copy(d)
 
     def clone(self) -> "SpiralTracker":
         """An independent copy (same state, same future)."""
@@ -336,18 +352,18 @@ class SpiralTracker(GateMixin, FilterMixin, RegimeMixin, AssessMixin):
         n = len(self._probes)
         cx = lambda z: [z.real, z.imag]  # noqa: E731
         return {
-            "schema": SCHEMA, "version": STATE_VERSION, "config": self.config.to_dict(), "probes": list(self._probes),
+            "schema": SCHEMA, "version": STATE_VERSION, "config": self._config_dict(), "probes": list(self._probes),
             "noise": self._ne.to_dict(), "quality": self._pq.to_dict(), "outliers": list(self._outl),
-            "counts": copy.deepcopy(self._counts), "t_last": self._t_last, "seg": copy.deepcopy(self._seg),
+            "counts": _copy(self._counts), "t_last": self._t_last, "seg": _copy(self._seg),
             "bin": self._binr.to_dict(), "window": self._win.to_dict(n),
             "ekf": None if self._ekf is None else ekf_to_dict(self._ekf), "in_ekf": list(self._in_ekf),
-            "t_x": self._t_x, "frozen": self._frozen, "reg": copy.deepcopy(self._reg), "sm": self._sm.to_dict(),
+            "t_x": self._t_x, "frozen": self._frozen, "reg": _copy(self._reg), "sm": self._sm.to_dict(),
             "det": self._det.to_dict(), "pending": [[[t, *cx(z), w] for (t, z, w) in p] for p in self._pending],
-            "pending_step": copy.deepcopy(self._pending_step), "last_seen": list(self._last_seen),
+            "pending_step": _copy(self._pending_step), "last_seen": list(self._last_seen),
             "last_good": list(self._last_good), "forced_departure": self._forced_departure,
             "lost": list(self._lost), "dt_typ": self._dt_typ, "nbins": self._nbins,
-            "forecast": copy.deepcopy(self._forecast), "held": None if self._held is None else self._held.to_dict(),
-            "gap": copy.deepcopy(self._gap), "flags": dict(self._flags), "seg_counts": dict(self._seg_counts),
+            "forecast": _copy(self._forecast), "held": None if self._held is None else self._held.to_dict(),
+            "gap": _copy(self._gap), "flags": dict(self._flags), "seg_counts": dict(self._seg_counts),
             "snap": dict(self._snap), "snap_noise": list(self._snap_noise), "alarms": [a.to_dict() for a in self._alarms],
             "segments": [s.to_dict() for s in self._segments], "speed_term": self._spd.to_dict(),
             "limit_cycle": self._lc.to_dict(),
@@ -358,8 +374,8 @@ class SpiralTracker(GateMixin, FilterMixin, RegimeMixin, AssessMixin):
         """Restore a tracker saved by :meth:`to_dict`."""
         if d.get("schema") != SCHEMA:
             raise TrackerError(f"not a tracker state (schema {d.get('schema')!r}, expected {SCHEMA!r})")
-        if d.get("version") != STATE_VERSION:
-            raise TrackerError(f"tracker state version {d.get('version')!r} is not {STATE_VERSION}")
+        if d.get("version") not in (2, STATE_VERSION):
+            raise TrackerError(f"tracker state version {d.get('version')!r} is not 2 or {STATE_VERSION}")
         tr = cls(TrackerConfig.from_dict(d["config"]))
         tr._probes = list(d["probes"])
         tr._pidx = {p: i for i, p in enumerate(tr._probes)}

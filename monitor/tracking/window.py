@@ -186,10 +186,15 @@ class Window:
         K = len(self.t)
         N = np.zeros((K, n))
         TZ = np.zeros((K, n, 3))
+        idx, vals = [], []
         for r, cells in enumerate(self.cells):
-            for j, (cnt, tm, re, im) in cells.items():
-                N[r, j] = cnt
-                TZ[r, j] = tm, re, im
+            for j, c in cells.items():
+                idx.append(r * n + j)
+                vals.append(c)
+        if idx:
+            v = np.array(vals, float)
+            N.flat[idx] = v[:, 0]
+            TZ.reshape(K * n, 3)[idx] = v[:, 1:]
         return {"bin_s": self.bin_s, "fine": self.fine, "resolution": self.resolution, "t": pack(self.t),
                 "span": pack(self.span), "n": pack(N, "i8"), "tz": pack(TZ), "speed": pack(np.array(self.speed).reshape(K, 2))}
 
