@@ -14,8 +14,9 @@ import math
 
 import numpy as np
 
-from .ekf import _H, SpiralEKF, _hx, residual
+from .ekf import FastEKF
 from .regime import _TINY_VAR, new_regime
+from .states import CONFIRMED
 
 
 class FilterMixin:
@@ -53,13 +54,15 @@ class FilterMixin:
                 return
             self._ekf_predict(tb)
             try:
-                self._ekf_update(tb, rows)
+                self._ekf_update(tb, rows, spd)
             except np.linalg.LinAlgError:
                 # a singular innovation covariance (a degenerate restart): restart from a refit
                 self._counts["filter_restarts"] = self._counts.get("filter_restarts", 0) + 1
                 if not self._refit("singular"):
                     self._new_regime_at(tb, reason="singular")
         self._trim_window()
+        if self._sm.state == CONFIRMED:  # the limit-cycle stage's history (it outlives the regimes)
+            self._lc.add(tb, rows, self._sigma2, self._sm.confirmed_period)
         self._after_bin()
         self._check_probes(tb)
         self._update_gates()
@@ -142,7 +145,7 @@ class FilterMixin:
 
     def _init_filter(self, tb, rows):
         n = len(self._probes)
-        self._ekf = SpiralEKF(n)
+        self._ekf = FastEKF(n)
         x = np.zeros(4 * n + 2)
         P = np.zeros((4 * n + 2, 4 * n + 2))
         for j in range(n):
@@ -181,7 +184,7 @@ class FilterMixin:
             i = 4 * j
             P[i, i] = P[i + 1, i + 1] = 1e4
             P[i + 2, i + 2] = P[i + 3, i + 3] = self._v_prior()
-        ekf = SpiralEKF(n)
+        ekf = FastEKF(n)
         ekf.x, ekf.P = x, P
         self._ekf = ekf
         while len(self._in_ekf) < n:
@@ -195,19 +198,19 @@ class FilterMixin:
         self._reg["rows_at_refit"] = 0
 
     def _Q(self, dt):
-        """Process noise: the configured random walks, plus a random walk of the positions
-        whose variance over a refit block equals the slow misfit of the last refit (a
-        vector the model does not describe is followed instead of being gated out)."""
+        """Process noise (the diagonal of Q): the configured random walks, plus a random
+        walk of the positions whose variance over a refit block equals the slow misfit of
+        the last refit (a vector the model does not describe is followed instead of being
+        gated out)."""
         cfg = self.config
-        m = self._ekf.x.size
-        Q = np.zeros((m, m))
+        Q = np.zeros(self._ekf.x.size)
         q = self._reg.get("q_walk") if self._reg is not None else None
         for j in range(self._ekf.n):
             qj = cfg.q_centre_um**2 + (q[j] if q and j < len(q) else 0.0)
             if qj > 0:
-                Q[4 * j, 4 * j] = Q[4 * j + 1, 4 * j + 1] = qj * dt / 2
+                Q[4 * j] = Q[4 * j + 1] = qj * dt / 2
         if cfg.q_lambda > 0 and not self._frozen:
-            Q[-2, -2] = Q[-1, -1] = cfg.q_lambda**2 * dt
+            Q[-2] = Q[-1] = cfg.q_lambda**2 * dt
         return Q
 
     def _ekf_predict(self, t):
@@ -216,32 +219,34 @@ class FilterMixin:
             self._ekf.step(dt, self._Q(dt))
             self._t_x = t
 
-    def _ekf_update(self, tb, rows):
+    def _ekf_update(self, tb, rows, speed=None):
         ekf = self._ekf
         probes = sorted(rows)
         deltas = [rows[j][1] - tb for j in probes]
         z = np.empty(2 * len(probes))
         Rd = np.empty(2 * len(probes))
+        spd = self._spd if self._spd.active and speed is not None else None
         for i, j in enumerate(probes):
             n, _, re, im = rows[j]
+            if spd is not None:  # the data less the speed term of the last refit
+                c = spd.correction(j, speed)
+                re, im = re - c.real, im - c.imag
             z[2 * i], z[2 * i + 1] = re, im
             Rd[2 * i] = Rd[2 * i + 1] = self._sigma2(j) / (2 * n)  # R: sigma^2 / (2 n) per component
-        ekf.update(z, _H, _hx, R=np.diag(Rd), args=(probes, deltas), hx_args=(probes, deltas), residual=residual)
+        ekf.update(z, probes, deltas, Rd)
         P = ekf.P
         ekf.P = 0.5 * (P + P.T)
         if not self._frozen:
             self._clip_lambda()
-        # whitened innovations for the departure detector (prior y and S from filterpy)
+        # whitened innovations for the departure detector (prior y and S of the update):
+        # e = L^-1 y per probe, L the Cholesky factor of its 2 x 2 block of S
         y, S = ekf.y, ekf.S
-        e = {}
-        for i, j in enumerate(probes):
-            s11, s12, s22 = S[2 * i, 2 * i], S[2 * i, 2 * i + 1], S[2 * i + 1, 2 * i + 1]
-            l11 = math.sqrt(max(s11, 1e-300))
-            l21 = s12 / l11
-            l22 = math.sqrt(max(s22 - l21 * l21, 1e-300))
-            e1 = y[2 * i] / l11
-            e[j] = complex(e1, (y[2 * i + 1] - l21 * e1) / l22)
-        self._det.push(e)
+        d = np.diagonal(S)
+        l11 = np.sqrt(np.maximum(d[0::2], 1e-300))
+        l21 = np.diagonal(S, 1)[0::2] / l11
+        l22 = np.sqrt(np.maximum(d[1::2] - l21 * l21, 1e-300))
+        e1 = y[0::2] / l11
+        self._det.push_arrays(np.array(probes), e1 + 1j * ((y[1::2] - l21 * e1) / l22))
 
     def _clip_lambda(self):
         x = self._ekf.x

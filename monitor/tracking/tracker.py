@@ -48,6 +48,8 @@ from .gate import GateMixin
 from .noise import NoiseEstimator
 from .quality import ProbeQuality
 from .regime import RegimeMixin
+from .limitcycle import LimitCycle
+from .speedterm import SpeedTerm
 from .results import ALARM_KINDS, Alarm, Forecast, SpiralEstimate, alarm_from_dict, estimate_from_dict
 from .states import CONFIRMED, STATES, STEADY, SUSPECTED, StateMachine
 from .window import Binner, Window
@@ -56,8 +58,18 @@ __all__ = ["Alarm", "Forecast", "SpiralEstimate", "SpiralTracker", "TrackerConfi
            "ALARM_KINDS", "CONFIRMED", "STEADY", "SUSPECTED", "transition", "transition_jacobian"]
 
 SCHEMA = "spiralwatch.tracker/2"
-STATE_VERSION = 2
+STATE_VERSION = 3  # 3: the speed term and the limit-cycle stage (version 2 states read without them)
 _MAX_ALARMS = 10000
+
+
+def _copy(x):
+    """A deep copy of plain JSON values (dict, list, scalars): copy.deepcopy without its
+    memo and dispatch, which cost most of a checkpoint's encoding."""
+    if isinstance(x, dict):
+        return {k: _copy(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_copy(v) for v in x]
+    return x
 
 
 class SpiralTracker(GateMixin, FilterMixin, RegimeMixin, AssessMixin):
@@ -99,7 +111,8 @@ class SpiralTracker(GateMixin, FilterMixin, RegimeMixin, AssessMixin):
         self._start_segment_state()
         self._version = 0
         self._est_cache = None
-        self._fit_cache = None  # (fit, T, Z, W) of the last moving refit; transient, used within one bin
+        self._fit_cache = None  # (fit, T, Z, W, X) of the last moving refit; transient, used within one bin
+        self._gap_thr = None  # (version, the dropout threshold of _gap_threshold), transient
 
     def _start_segment_state(self):
         n = len(self._probes)
@@ -112,7 +125,7 @@ class SpiralTracker(GateMixin, FilterMixin, RegimeMixin, AssessMixin):
         self._reg = None
         self._sm = StateMachine(self.config)
         self._det = ChangeDetector(self.config.change_probability, n)
-        self._pending = [[] for _ in range(n)]  # gated samples (t, z) per probe
+        self._pending = [[] for _ in range(n)]  # gated samples (t, z, speed) per probe
         self._pending_step = None  # {"t": t_first, "stepped": [...], "clean": [...]}
         self._last_seen = [None] * n
         self._last_good = [None] * n  # last sample that passed the gate, per probe
@@ -128,6 +141,8 @@ class SpiralTracker(GateMixin, FilterMixin, RegimeMixin, AssessMixin):
         self._seg_counts = {"samples": 0, "outliers": 0, "rejected": 0}
         self._snap = dict(self._seg_counts)  # counts at the last state change (in the estimate)
         self._snap_noise = []
+        self._spd = SpeedTerm()  # the vector's dependence on the speed (last refit), per segment
+        self._lc = LimitCycle()  # growth over the last turn of a confirmed spiral, its limit cycle
 
     def _touch(self):
         """The state changed: the next estimate is rebuilt, with the counts as of now."""
@@ -135,6 +150,12 @@ class SpiralTracker(GateMixin, FilterMixin, RegimeMixin, AssessMixin):
         self._snap = dict(self._seg_counts)
         n = self._ekf.n if self._ekf is not None else 0
         self._snap_noise = [math.sqrt(self._sigma2(j)) for j in range(n)]  # the estimate's noise, as of now
+
+    def _config_dict(self):
+        d = self._thr_cache.get("config")  # the configuration is frozen: its dict once
+        if d is None:
+            d = self._thr_cache["config"] = self.config.to_dict()
+        return _copy(d)
 
     def clone(self) -> "SpiralTracker":
         """An independent copy (same state, same future)."""
@@ -212,7 +233,10 @@ class SpiralTracker(GateMixin, FilterMixin, RegimeMixin, AssessMixin):
         self._t_last = t
         ang = math.radians(ph)
         z = complex(0.5 * A * math.cos(ang), -0.5 * A * math.sin(ang))  # z = (A/2) exp(-i phi)
-        if self._ekf is not None and t_prev is not None and t - t_prev > self._gap_threshold():
+        gt = self._gap_thr
+        if gt is None or gt[0] != self._version:
+            gt = self._gap_thr = (self._version, self._gap_threshold())  # changes only with the state
+        if self._ekf is not None and t_prev is not None and t - t_prev > gt[1]:
             self._dropout(t_prev, t)
         # ---- bins
         if self._binr.due(t):
@@ -225,11 +249,11 @@ class SpiralTracker(GateMixin, FilterMixin, RegimeMixin, AssessMixin):
         self._ne.update(j, t, z)  # every valid sample: the noise does not depend on the gate
         # ---- gate (only once the noise is known)
         if self._in_ekf[j] and self._ne.ready(j):
-            d2 = self._gate_d2(j, t, z)
+            d2 = self._gate_d2(j, t, z - self._spd.correction(j, spd) if self._spd.active else z)
             bad = d2 > self._gate
             self._quality(j, t, bad)
             if bad:
-                self._outlier(j, t, z)
+                self._outlier(j, t, z, spd)
                 return self.estimate
             self._last_good[j] = t
             if self._pending[j]:
@@ -328,20 +352,21 @@ class SpiralTracker(GateMixin, FilterMixin, RegimeMixin, AssessMixin):
         n = len(self._probes)
         cx = lambda z: [z.real, z.imag]  # noqa: E731
         return {
-            "schema": SCHEMA, "version": STATE_VERSION, "config": self.config.to_dict(), "probes": list(self._probes),
+            "schema": SCHEMA, "version": STATE_VERSION, "config": self._config_dict(), "probes": list(self._probes),
             "noise": self._ne.to_dict(), "quality": self._pq.to_dict(), "outliers": list(self._outl),
-            "counts": copy.deepcopy(self._counts), "t_last": self._t_last, "seg": copy.deepcopy(self._seg),
+            "counts": _copy(self._counts), "t_last": self._t_last, "seg": _copy(self._seg),
             "bin": self._binr.to_dict(), "window": self._win.to_dict(n),
             "ekf": None if self._ekf is None else ekf_to_dict(self._ekf), "in_ekf": list(self._in_ekf),
-            "t_x": self._t_x, "frozen": self._frozen, "reg": copy.deepcopy(self._reg), "sm": self._sm.to_dict(),
-            "det": self._det.to_dict(), "pending": [[[t, *cx(z)] for (t, z) in p] for p in self._pending],
-            "pending_step": copy.deepcopy(self._pending_step), "last_seen": list(self._last_seen),
+            "t_x": self._t_x, "frozen": self._frozen, "reg": _copy(self._reg), "sm": self._sm.to_dict(),
+            "det": self._det.to_dict(), "pending": [[[t, *cx(z), w] for (t, z, w) in p] for p in self._pending],
+            "pending_step": _copy(self._pending_step), "last_seen": list(self._last_seen),
             "last_good": list(self._last_good), "forced_departure": self._forced_departure,
             "lost": list(self._lost), "dt_typ": self._dt_typ, "nbins": self._nbins,
-            "forecast": copy.deepcopy(self._forecast), "held": None if self._held is None else self._held.to_dict(),
-            "gap": copy.deepcopy(self._gap), "flags": dict(self._flags), "seg_counts": dict(self._seg_counts),
+            "forecast": _copy(self._forecast), "held": None if self._held is None else self._held.to_dict(),
+            "gap": _copy(self._gap), "flags": dict(self._flags), "seg_counts": dict(self._seg_counts),
             "snap": dict(self._snap), "snap_noise": list(self._snap_noise), "alarms": [a.to_dict() for a in self._alarms],
-            "segments": [s.to_dict() for s in self._segments],
+            "segments": [s.to_dict() for s in self._segments], "speed_term": self._spd.to_dict(),
+            "limit_cycle": self._lc.to_dict(),
         }
 
     @classmethod
@@ -349,8 +374,8 @@ class SpiralTracker(GateMixin, FilterMixin, RegimeMixin, AssessMixin):
         """Restore a tracker saved by :meth:`to_dict`."""
         if d.get("schema") != SCHEMA:
             raise TrackerError(f"not a tracker state (schema {d.get('schema')!r}, expected {SCHEMA!r})")
-        if d.get("version") != STATE_VERSION:
-            raise TrackerError(f"tracker state version {d.get('version')!r} is not {STATE_VERSION}")
+        if d.get("version") not in (2, STATE_VERSION):
+            raise TrackerError(f"tracker state version {d.get('version')!r} is not 2 or {STATE_VERSION}")
         tr = cls(TrackerConfig.from_dict(d["config"]))
         tr._probes = list(d["probes"])
         tr._pidx = {p: i for i, p in enumerate(tr._probes)}
@@ -369,7 +394,7 @@ class SpiralTracker(GateMixin, FilterMixin, RegimeMixin, AssessMixin):
         tr._reg = copy.deepcopy(d["reg"])
         tr._sm = StateMachine.from_dict(tr.config, d["sm"])
         tr._det = ChangeDetector.from_dict(d["det"])
-        tr._pending = [[(t, complex(re, im)) for (t, re, im) in p] for p in d["pending"]]
+        tr._pending = [[(q[0], complex(q[1], q[2]), q[3] if len(q) > 3 else None) for q in p] for p in d["pending"]]
         tr._pending_step = copy.deepcopy(d["pending_step"])
         tr._last_seen = list(d["last_seen"])
         tr._last_good = list(d["last_good"])
@@ -387,6 +412,8 @@ class SpiralTracker(GateMixin, FilterMixin, RegimeMixin, AssessMixin):
         tr._snap_noise = list(d["snap_noise"])
         tr._alarms = [alarm_from_dict(a) for a in d["alarms"]]
         tr._segments = [estimate_from_dict(s) for s in d["segments"]]
+        tr._spd = SpeedTerm.from_dict(d.get("speed_term"))  # absent in version 2
+        tr._lc = LimitCycle.from_dict(d.get("limit_cycle"))
         if tr._ekf is not None:
             tr._update_gates()
         return tr
