@@ -80,7 +80,8 @@ class SampleValidator:
         names = frozenset(probes)
         self.probes = names or None
 
-    def reason(self, t, probe, a, phi, speed, quality):
+    def value_reason(self, t, a, phi, speed, quality):
+        """The reason a sample's values alone are invalid (no state), or None."""
         if not (math.isfinite(t) and math.isfinite(a) and math.isfinite(phi) and math.isfinite(speed)):
             return "nan"
         if abs(t) > MAX_ABS_TIME_S:
@@ -97,6 +98,13 @@ class SampleValidator:
             return "speed too large"
         if quality not in QUALITY:
             return "unknown quality"
+        return None
+
+    def reason(self, t, probe, a, phi, speed, quality):
+        """The reason the sample is rejected (module docstring's order), or None."""
+        why = self.value_reason(t, a, phi, speed, quality)
+        if why is not None:
+            return why
         if self.probes is not None and probe not in self.probes:
             return "unknown probe"
         key = (t, a, phi, speed, quality)
@@ -117,6 +125,11 @@ class SampleValidator:
         if r is not None:
             self.counter.reject(r, where)
             return False
+        self.record(t, probe, a, phi, speed, quality)
+        return True
+
+    def record(self, t, probe, a, phi, speed, quality) -> None:
+        """Count a sample that passed :meth:`reason` as accepted and remember it."""
         self.counter.accept()
         self._last[probe] = t
         rec = self._recent.get(probe)
@@ -127,4 +140,3 @@ class SampleValidator:
         rec[1].add(key)
         if len(rec[0]) > self.WINDOW:
             rec[1].discard(rec[0].popleft())
-        return True

@@ -151,33 +151,16 @@ class Ingest:
         if not isinstance(q, str):
             self.reject("wrong type", origin, f"{name}/{probe}: quality is {type(q).__name__}")
             return False
-        why = None
         if phi == 360.0:  # the same angle as 0 (plant systems report 0..360 inclusive)
             phi = 0.0
-        if not (math.isfinite(a) and math.isfinite(phi) and math.isfinite(speed)):
-            why = "nan"
-        elif a < 0:
-            why = "negative amplitude"
-        elif a > self.limits.max_amplitude_um_pp:
-            why = "amplitude too large"
-        elif not 0.0 <= phi < 360.0:
-            why = "phase out of range"
-        elif speed < 0:
-            why = "negative speed"
-        elif speed > self.limits.max_speed_rpm:
-            why = "speed too large"
-        elif q not in QUALITY:
-            why = "unknown quality"
-        else:
+        why = mr.validator.value_reason(t, a, phi, speed, q)  # with the daemon's [limits]
+        if why is None:
             rt = mr.resume_t.get(probe)
-            if rt is not None and t <= rt:
-                why = "already recorded"
-            else:
-                why = mr.validator.reason(t, probe, a, phi, speed, q)
+            why = "already recorded" if rt is not None and t <= rt else mr.validator.reason(t, probe, a, phi, speed, q)
         if why is not None:
             self._time_reject(mr, why, origin, f"{name}/{probe}: t={t!r} A={a!r} phi={phi!r} rpm={speed!r} q={q!r}")
             return False
-        mr.validator.check(t, probe, a, phi, speed, q, "")
+        mr.validator.record(t, probe, a, phi, speed, q)
         self._accept(mr, Sample(t, probe, a, phi, speed, q))
         return True
 

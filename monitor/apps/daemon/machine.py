@@ -21,7 +21,8 @@ class MachineRuntime:
         self.name = cfg.name
         self.probes = frozenset(cfg.probes)
         self.counter = ReadCounter(cfg.name)
-        self.validator = SampleValidator(self.counter, cfg.probes)
+        self.validator = SampleValidator(self.counter, cfg.probes, max_amplitude_um_pp=limits.max_amplitude_um_pp,
+                                         max_speed_rpm=limits.max_speed_rpm)
         self.tracker = tracker
         self.last_t: dict[str, float] = {}  # probe -> last accepted sample time
         self.resume_t: dict[str, float] = {}  # probe -> last time recorded before this run
