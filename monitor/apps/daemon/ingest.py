@@ -18,7 +18,7 @@ from datetime import datetime, timezone
 from monitor.apps.daemon.machine import MachineRuntime
 from monitor.apps.daemon.outputs import _finite
 from monitor.extract.slowroll import compensate_sample
-from monitor.io.records import EVENT_KINDS, QUALITY, Event, Sample
+from monitor.io.records import EVENT_KINDS, Event, Sample
 
 log = logging.getLogger("spiralwatch.daemon")
 
