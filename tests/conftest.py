@@ -48,3 +48,56 @@ def systems():
         return cache[key]
 
     return get
+
+
+class RerunViewer:
+    """A headless rerun viewer on 127.0.0.1 that saves what it receives to ``rrd``."""
+
+    def __init__(self, exe, rrd):
+        import socket
+        import subprocess
+        import time
+
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        self.url, self.rrd = f"rerun+http://127.0.0.1:{port}/proxy", rrd
+        self.proc = subprocess.Popen([str(exe), "--bind", "127.0.0.1", "--port", str(port), "--save", str(rrd)],
+                                     env={**os.environ, "CI": "true"}, stdout=subprocess.DEVNULL,
+                                     stderr=subprocess.DEVNULL)
+        deadline = time.monotonic() + 20
+        while socket.socket().connect_ex(("127.0.0.1", port)) != 0:
+            if time.monotonic() > deadline:
+                self.stop()
+                raise AssertionError("the headless rerun viewer did not start within 20 s")
+            time.sleep(0.1)
+
+    def stop(self):
+        """Let the viewer write the rest of the recording and end (idempotent)."""
+        import signal
+        import subprocess
+        import time
+
+        if self.proc.poll() is not None:
+            return
+        time.sleep(0.5)
+        self.proc.send_signal(signal.SIGINT)
+        try:
+            self.proc.wait(10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+
+
+@pytest.fixture
+def rerun_viewer(tmp_path):
+    """A started :class:`RerunViewer` (skips when the rerun CLI binary is not installed)."""
+    import rerun
+
+    exe = Path(rerun.__file__).parent.parent / "rerun_cli" / "rerun"
+    if not exe.exists():
+        pytest.skip(f"rerun CLI binary not found at {exe}")
+    viewer = RerunViewer(exe, tmp_path / "live.rrd")
+    try:
+        yield viewer
+    finally:
+        viewer.stop()

@@ -647,20 +647,8 @@ compression = "none"
 
 
 @pytest.mark.filterwarnings("ignore:RRD file has no footer")
-def test_rerun_live_sink_to_headless_viewer(tmp_path):
-    import rerun
-
-    exe = Path(rerun.__file__).parent.parent / "rerun_cli" / "rerun"
-    if not exe.exists():
-        pytest.skip(f"rerun CLI binary not found at {exe}")
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    rrd = tmp_path / "live.rrd"
-    viewer = subprocess.Popen([str(exe), "--bind", "127.0.0.1", "--port", str(port), "--save", str(rrd)],
-                              env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+def test_rerun_live_sink_to_headless_viewer(tmp_path, rerun_viewer):
     try:
-        _wait(lambda: socket.socket().connect_ex(("127.0.0.1", port)) == 0, 20, "the rerun sink")
         body = f"""
 [[machine]]
 name = "V"
@@ -671,7 +659,7 @@ threshold_deg = 20.0
 [sources.tcp]
 port = 0
 [sinks.rerun]
-url = "rerun+http://127.0.0.1:{port}/proxy"
+url = "{rerun_viewer.url}"
 interval_s = 0.05
 """
         cfg = _inproc_config(tmp_path, body)
@@ -692,15 +680,10 @@ interval_s = 0.05
         d = asyncio.run(run())
         assert d.rerun is not None and d.rerun.sent == 40 and d.machines["V"].alarms == 2
     finally:
-        time.sleep(0.5)
-        viewer.send_signal(signal.SIGINT)
-        try:
-            viewer.wait(10)
-        except subprocess.TimeoutExpired:
-            viewer.kill()
+        rerun_viewer.stop()
     from rerun.chunk import RrdReader
 
-    paths = {str(c.entity_path) for c in RrdReader(str(rrd)).stream()}
+    paths = {str(c.entity_path) for c in RrdReader(str(rerun_viewer.rrd)).stream()}
     assert any("V/X/amplitude_um_pp" in p for p in paths) and any("V/alarms" in p for p in paths), paths
 
 

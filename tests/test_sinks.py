@@ -3,8 +3,6 @@ stream to a headless `rerun --save` sink) and MCAP (foxglove.Log, per-probe esti
 
 import json
 import os
-import signal
-import socket
 import subprocess
 import sys
 import time
@@ -179,32 +177,16 @@ def test_mcap_probe_estimates_flat_and_equal_to_frame(replayed):
     assert conf["period_min"].notna().all() and frame[frame["state"] == "steady"]["period_min"].isna().all()
 
 
-def test_replay_connect_streams_to_a_headless_viewer_as_it_runs(spiral, tmp_path, capsys):
-    if not RERUN.exists():
-        pytest.skip(f"rerun CLI binary not found at {RERUN}")
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    rrd = tmp_path / "live.rrd"
-    viewer = subprocess.Popen([str(RERUN), "--bind", "127.0.0.1", "--port", str(port), "--save", str(rrd)],
-                              env={**os.environ, "CI": "true"}, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+def test_replay_connect_streams_to_a_headless_viewer_as_it_runs(spiral, tmp_path, capsys, rerun_viewer):
     try:
-        deadline = time.monotonic() + 20
-        while socket.socket().connect_ex(("127.0.0.1", port)) != 0:
-            assert time.monotonic() < deadline, "the rerun sink did not start"
-            time.sleep(0.1)
         wall = time.monotonic()
         code = cli.main(["replay", str(spiral), "--out", str(tmp_path), "--no-rrd", "--no-diagnosis",
-                         "--speed", "x5400", "--connect", f"rerun+http://127.0.0.1:{port}/proxy"])
+                         "--speed", "x5400", "--connect", rerun_viewer.url])
         wall = time.monotonic() - wall
         out = capsys.readouterr().out
     finally:
-        time.sleep(0.5)
-        viewer.send_signal(signal.SIGINT)
-        try:
-            viewer.wait(10)
-        except subprocess.TimeoutExpired:
-            viewer.kill()
+        rerun_viewer.stop()
+    rrd = rerun_viewer.rrd
     assert code == 0
     assert wall >= 0.9 * 3 * 3600 / 5400  # paced: 3 h of recording at x5400 take at least 2 s
     lines = out.splitlines()
