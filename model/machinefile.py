@@ -38,6 +38,12 @@ from .rotor import (
 MERGE_TOL = 1e-9
 """Nodes (and positions) closer than this (m) are the same node."""
 
+MIN_ELEMENT_ASPECT = 1e-3
+"""Shortest shaft element as a fraction of its outer diameter. A shorter Timoshenko element
+has a shear stiffness kGA/L so far above the rest of the model that the matrices lose all
+digits (a 1 nm element on a 0.5 m shaft: stiffness ratio about 1e19); shipped machines have
+0.026 or more."""
+
 DEFAULT_MAX_ELEMENT_LENGTH = 0.1
 """Default ``[mesh] max_element_length`` (m)."""
 
@@ -379,9 +385,22 @@ def _mesh(sections: list[_Section], points, file: str) -> tuple[np.ndarray, tupl
     for s, a, b, n_el in pieces:
         for k in range(1, n_el + 1):
             z_left, z_right = nodes[-1], (b if k == n_el else a + (b - a) * k / n_el)
+            _check_element_length(s, z_left, z_right, file)
             segments += _elements(s, len(nodes) - 1, z_left, z_right)
             nodes.append(z_right)
     return np.array(nodes), tuple(segments)
+
+
+def _check_element_length(s: _Section, z_left: float, z_right: float, file: str) -> None:
+    """MachineFileError when the element z_left..z_right is shorter than MIN_ELEMENT_ASPECT x its OD."""
+    od = max(max(ly.odl, ly.odr) for ly in s.layers)
+    if z_right - z_left < MIN_ELEMENT_ASPECT * od:
+        raise MachineFileError(
+            f"shaft element from z={_fmt(z_left)} to {_fmt(z_right)} m is {_fmt(z_right - z_left)} m long, "
+            f"shorter than {_fmt(MIN_ELEMENT_ASPECT)} x its outer diameter {_fmt(od)} m: a section that "
+            f"short, or a bearing, disk, probe or hot spot that close to a section end or another "
+            f"point, leaves the stiffness matrix without accurate digits; join or move them ({file})"
+        )
 
 
 def _elements(s: _Section, n: int, z_left: float, z_right: float) -> list[ShaftSegment]:
