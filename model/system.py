@@ -33,6 +33,23 @@ allocated; the banded solvers would cope, but no lateral rotor model needs that 
 MAX_LENGTH = 1000.0
 """Largest magnitude of a length, axial position or diameter in a machine or ROSS file (m)."""
 
+MAX_DENSE_ORDER = 4000
+"""Largest pencil the dense reference eigensolvers accept (states). QZ costs O(N^3): the
+tg450 pencil (820 states) takes about 3 s, one of 4000 states minutes and gigabytes."""
+
+
+def check_dense_order(order: int, system_name: str, fast: str) -> None:
+    """ModelError when a dense eigenproblem of ``order`` states exceeds MAX_DENSE_ORDER.
+
+    ``fast`` names the solver to use instead (in the message).
+    """
+    if order > MAX_DENSE_ORDER:
+        raise ModelError(
+            f"the dense reference solver would factor a {order}-state pencil for machine "
+            f"{system_name!r}, more than the {MAX_DENSE_ORDER} it accepts (O(N^3) time, "
+            f"{16 * order * order * 6 / 1e9:.1f} GB): use {fast}"
+        )
+
 
 def _readonly(a):
     a = np.array(a, copy=True)

@@ -33,7 +33,7 @@ import numpy as np
 import scipy.linalg as sla
 
 from .errors import ModelError, SolverError
-from .system import RotorSystem, equilibrate
+from .system import RotorSystem, check_dense_order, equilibrate
 from .system import _readonly as _ro
 
 from .mechanisms import DIRECTION_RTOL, MECHANISMS, mechanism_name, mechanism_order, spiral_direction  # noqa: F401 (re-exported)
@@ -275,6 +275,7 @@ def augmented_matrices(system: RotorSystem, speed: float, inputs):
 
 def _thermal_dense(system, speed, inputs):
     hs, T, S, q, p, k = _prepare(system, inputs)
+    check_dense_order(2 * system.n + T.shape[1], system.name, "method='reduced' (exact, the default)")
     F, E = augmented_matrices(system, speed, inputs)
     n, m2 = system.n, T.shape[1]
     r, c = equilibrate(F, E)

@@ -241,3 +241,19 @@ def test_pedestal_dofs_sit_next_to_their_bearing_node_and_reduced_equals_dense()
     a = thermal_modes(system, W, inputs, "reduced")
     b = thermal_modes(system, W, inputs, "dense")
     np.testing.assert_allclose(np.sort_complex(a.eigenvalues), np.sort_complex(b.eigenvalues), rtol=0, atol=1e-9 * W)
+
+
+def test_dense_reference_refuses_huge_pencils():
+    """The O(N^3) dense solvers name the pencil size and the bound instead of running for
+    hours (jeffcott with 600 elements: 2 x 2404 rotor states); the reduced solver still runs."""
+    from model.system import MAX_DENSE_ORDER
+
+    system = jeffcott(n_el=600)
+    W = 300.0
+    inputs = shared_heat_ratio(system, W, "velocity", 1.0, 1e-3)
+    assert 2 * system.n > MAX_DENSE_ORDER
+    with pytest.raises(ModelError, match=rf"{2 * system.n + 2}-state pencil .*'jeffcott'.*the {MAX_DENSE_ORDER} it accepts.*method='reduced'"):
+        thermal_modes(system, W, inputs, method="dense")
+    with pytest.raises(ModelError, match=rf"{2 * system.n}-state pencil .*method='projected'"):
+        modes(system, W, 4, "dense")
+    assert thermal_modes(system, W, inputs).eigenvalues.size == 1
