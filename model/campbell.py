@@ -20,7 +20,7 @@ from scipy.optimize import linear_sum_assignment
 
 from .errors import ModelError, SolverError
 from .series import BandedA, operators
-from .system import RotorSystem, equilibrate
+from .system import RotorSystem, check_dense_order, equilibrate
 from .system import _readonly as _ro
 
 
@@ -113,6 +113,7 @@ def _oscillatory(lam):
 
 
 def _dense_eigs(system, speed):
+    check_dense_order(2 * system.n, system.name, "method='projected' or 'sparse'")
     M, D, K = (a.toarray() for a in system.matrices(speed))
     C = D + speed * system.G.toarray()
     n = system.n
@@ -177,6 +178,15 @@ def _refine(dyn, lam, x, tol=1e-8, maxit=10):
 
 
 def _projected_eigs(system, speed, k, basis, dyn=None):
+    """Lowest ``k`` oscillatory eigenpairs from the projected problem, refined on the full one.
+
+    The projected frequencies are only estimates (for an undamped rotor they are Ritz upper
+    bounds), so their order need not be the true order: a mode projected above the k-th can
+    refine below it. Candidates are therefore refined in projected order until the next one
+    lies above the k-th refined frequency by more than twice the largest relative move a
+    refinement has made (plus 5 %). None when two candidates refine to the same eigenvalue
+    or a refinement fails (the caller falls back to the sparse solver).
+    """
     dyn = dyn or BandedA(operators(system), speed)
     V = basis
     Mr = V.T @ dyn.mass_apply(V).real
@@ -190,18 +200,25 @@ def _projected_eigs(system, speed, k, basis, dyn=None):
     A = np.block([[np.zeros((nb, nb)), np.eye(nb)], [-Mi @ Kr, -Mi @ Cr]])
     w, y = np.linalg.eig(A)
     osc = np.flatnonzero(_oscillatory(w))
-    osc = osc[np.argsort(w[osc].imag)][:k]
+    osc = osc[np.argsort(w[osc].imag)]
     lams, vecs, its = [], [], []
+    move = 0.0
     for i in osc:
+        if len(lams) >= k:
+            kth = np.sort(np.array(lams).imag)[k - 1]
+            if w[i].imag > kth * (1.05 + 2.0 * move):
+                break
         lam, x, it = _refine(dyn, w[i], V @ y[:nb, i], tol=1e-6)  # error ~ (1e-6)^2 |lam|
         lams.append(lam), vecs.append(x), its.append(it)
+        move = max(move, abs(lam - w[i]) / abs(lam))
     lams = np.array(lams)
     if len(lams) > 1:
         gap = np.abs(lams[:, None] - lams[None, :])
         np.fill_diagonal(gap, np.inf)
         if np.any(gap < 1e-8 * np.abs(lams)[:, None]) or min(its) < 0:
             return None
-    return lams, np.array(vecs).T, max(its)
+    keep = np.argsort(lams.imag)[:k]
+    return lams[keep], np.array(vecs)[keep].T, max(its)
 
 
 def modes(system: RotorSystem, speed: float, n_modes: int = 12, method: str = "auto", basis=None,

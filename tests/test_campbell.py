@@ -59,3 +59,18 @@ def test_critical_speeds_are_intersections_with_1x(friswell):
 def test_campbell_rejects_unsorted_speeds(friswell):
     with pytest.raises(ModelError, match="increasing"):
         campbell(friswell, [10.0, 5.0])
+
+
+def test_projected_keeps_a_mode_whose_estimate_lies_above_the_kth():
+    """tests/data/close_modes.toml at 934 rad/s: the 6th mode (-4.455 + 210.230i) has a
+    projected estimate of 218.6 rad/s, above the 7th mode's (211.8); the projected solver
+    must still return the same six lowest modes as the dense reference."""
+    from pathlib import Path
+
+    from model import load_machine
+
+    system = load_machine(Path(__file__).parent / "data" / "close_modes.toml")
+    dense = modes(system, 934.2345986833449, 6, "dense")
+    fast = modes(system, 934.2345986833449, 6, "projected")
+    assert fast.diagnostics["method"] == "projected"
+    assert np.max(np.abs(fast.eigenvalues - dense.eigenvalues) / np.abs(dense.eigenvalues)) < 1e-9
