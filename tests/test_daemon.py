@@ -648,6 +648,8 @@ compression = "none"
 
 @pytest.mark.filterwarnings("ignore:RRD file has no footer")
 def test_rerun_live_sink_to_headless_viewer(tmp_path, rerun_viewer):
+    """One rerun recording per machine with the replay's views: polar plot, trends, speed,
+    alarms, and for the real tracker its estimates (a plug-in tracker's are not drawn)."""
     try:
         body = f"""
 [[machine]]
@@ -656,6 +658,11 @@ probes = ["X"]
 tracker_class = "{FAKE}"
 [machine.tracker]
 threshold_deg = 20.0
+[[machine]]
+name = "S"
+probes = ["A", "B"]
+[machine.tracker]
+noise_um = 0.2
 [sources.tcp]
 port = 0
 [sinks.rerun]
@@ -663,6 +670,7 @@ url = "{rerun_viewer.url}"
 interval_s = 0.05
 """
         cfg = _inproc_config(tmp_path, body)
+        spiral = [json.loads(x) for x in _spiral_lines("S", ["A", "B"], time.time() - 86400, 120, dt=10.0)[0]]
 
         async def run():
             d = dm.Daemon(cfg)
@@ -670,21 +678,29 @@ interval_s = 0.05
             try:
                 items = [{"machine": "V", "t": 1.75e9 + i, "probe": "X", "amplitude_um_pp": 1.0 + i,
                           "phase_lag_deg": 5.0 * i, "speed_rpm": 100.0} for i in range(40)]
-                await d.submit(items, "test")
-                await _until(lambda: d.machines["V"].accepted == 40)
+                await d.submit(items + spiral, "test")
+                await _until(lambda: d.machines["V"].accepted == 40 and d.machines["S"].accepted == 240)
                 await asyncio.sleep(0.2)
             finally:
                 await d.shutdown()
             return d
 
         d = asyncio.run(run())
-        assert d.rerun is not None and d.rerun.sent == 40 and d.machines["V"].alarms == 2
+        assert d.rerun is not None and d.rerun.sent == 280 and d.machines["V"].alarms == 2
+        assert d.sink_errors == 0, d.sink_error_counts  # the fake tracker's estimates are skipped, not an error
     finally:
         rerun_viewer.stop()
     from rerun.chunk import RrdReader
 
-    paths = {str(c.entity_path) for c in RrdReader(str(rerun_viewer.rrd)).stream()}
-    assert any("V/X/amplitude_um_pp" in p for p in paths) and any("V/alarms" in p for p in paths), paths
+    reader = RrdReader(str(rerun_viewer.rrd))
+    stores = {e.recording_id: e for e in reader.recordings()}
+    assert set(stores) == {"V", "S"}, stores
+    paths = {m: {str(c.entity_path) for c in reader.stream(store=e)} for m, e in stores.items()}
+    for want in ("/polar/X/samples", "/trend/amplitude/X", "/trend/phase_lag/X", "/speed/rpm", "/alarms"):
+        assert want in paths["V"], (want, paths["V"])
+    for want in ("/polar/A/samples", "/polar/B/samples", "/estimate/spiral_rate/omega", "/estimate/growth/alpha",
+                 "/polar/A/centre"):
+        assert want in paths["S"], (want, paths["S"])
 
 
 # =========================================================================== end to end (subprocess)

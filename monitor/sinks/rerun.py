@@ -75,14 +75,18 @@ class RerunLog:
         ``rerun+http://HOST:PORT/proxy`` of a running viewer or ``rerun --serve``/``--save`` sink.
     spawn : bool
         Start a local viewer (``rerun`` on ``spawn_port``) and stream to it.
+    application_id, recording_id : str, optional
+        rerun's names for the application and this recording (the daemon: one recording
+        per machine, named after it).
     """
 
     def __init__(self, path=None, *, machine: str, probes, probe_angles=None, orientation: str = "bently",
-                 grpc_url: str | None = None, spawn: bool = False, spawn_port: int = 9876, recording_id=None):
+                 grpc_url: str | None = None, spawn: bool = False, spawn_port: int = 9876,
+                 application_id: str = "spiralwatch", recording_id=None):
         self.probes = tuple(probes)
         self.orientation = check_orientation(orientation)
         self.angles = {p: float((probe_angles or {}).get(p, 0.0)) for p in self.probes}
-        self.rec = rr.RecordingStream("spiralwatch", recording_id=recording_id)
+        self.rec = rr.RecordingStream(application_id, recording_id=recording_id)
         if spawn:
             from rerun.sinks import spawn as spawn_viewer
 
@@ -210,10 +214,11 @@ class RerunLog:
 
     # ------------------------------------------------------------------ estimates
 
-    def estimates(self, estimates) -> None:
+    def estimates(self, estimates, spirals: str = "all") -> None:
         """Log tracker estimates (SpiralEstimate values): rate and growth with +-2 sigma
         bands, the period while a spiral is confirmed, and per probe the centre, the
-        fitted spiral and the predicted one."""
+        fitted spiral and the predicted one (at every estimate, or with ``spirals="last"``
+        at the last one only: a live view's batch)."""
         est = [e for e in estimates if e is not None]
         if not est:
             return
@@ -244,7 +249,7 @@ class RerunLog:
                 self.rec.send_columns(f"/polar/{_part(probe)}/centre", indexes=_timestamps(t[ok]),
                                       columns=rr.Points2D.columns(positions=_xy(w[ok]),
                                                                   radii=np.full(int(ok.sum()), 0.01 * self._r(probe))))
-        for e in est:
+        for e in est if spirals == "all" else est[-1:]:
             self._spirals(e)
 
     def estimate(self, e) -> None:

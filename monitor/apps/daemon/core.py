@@ -316,7 +316,7 @@ class Daemon(Ingest, Checkpointing):
             self.alarm_file = open(cfg.alarms_path, "a", encoding="utf-8")
         if cfg.rerun is not None:
             try:
-                self.rerun = RerunSink(cfg.rerun)
+                self.rerun = RerunSink(cfg.rerun, {m.name: m for m in cfg.machines})
             except Exception as err:  # noqa: BLE001 - the live view is optional
                 log.error("rerun sink disabled: %s", err)
         self.sources = build_sources(self)

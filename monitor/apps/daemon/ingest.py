@@ -241,6 +241,8 @@ class Ingest:
             mr.state = upd.state
         if not live:
             return
+        if self.rerun is not None and upd.estimate is not None:
+            self.rerun.estimate(mr.name, upd.estimate)
         if self.results is not None:  # results onto NATS (docs/fleet.md)
             if upd.estimate is not None:
                 self.results.result(mr.name, "estimate", upd.estimate, s.t)
@@ -268,7 +270,10 @@ class Ingest:
             except Exception as err:  # noqa: BLE001
                 self._sink_error("mcap", err)
         if self.rerun is not None:
-            self.rerun.sample(mr.name, s)
+            try:
+                self.rerun.sample(mr.name, s)
+            except Exception as err:  # noqa: BLE001 - the live view is optional
+                self._sink_error("rerun", err)
 
     def _alarm(self, mr: MachineRuntime, a: dict, t: float) -> None:
         mr.alarms += 1
@@ -297,7 +302,7 @@ class Ingest:
             self.results.result(mr.name, "alarm", rec, rec["t"])
         if self.rerun is not None:
             try:
-                self.rerun.text(mr.name, float(rec["t"]), f"{rec['kind']}: {rec['reason']} (state {rec['state']})")
+                self.rerun.alarm(mr.name, rec)
             except Exception as err:  # noqa: BLE001
                 self._sink_error("rerun", err)
 

@@ -8,6 +8,7 @@ import re
 import time
 from datetime import datetime, timezone
 from pathlib import Path
+from types import SimpleNamespace
 
 from monitor.apps.daemon.config import MachineConfig, McapConfig, RerunConfig, safe_name
 from monitor.io.mcapfile import McapSink
@@ -162,50 +163,67 @@ class RollingMcap:
 
 
 class RerunSink:
-    """Live view in a rerun viewer: samples batched per probe and sent with
-    ``send_columns`` every ``interval_s`` (rerun logs ~22k rows/s row by row, millions
-    per second in columns); alarms and state changes as text logs."""
+    """Live view in a rerun viewer: one recording per machine (recording id = the machine's
+    name) with the replay's views and blueprint (:class:`monitor.sinks.rerun.RerunLog`):
+    polar plot per probe, amplitude, phase lag, speed, spiral rate and growth with bands,
+    the fitted and predicted spiral, alarms. Samples and estimates are buffered and sent as
+    columns every ``interval_s``; the spiral curves are drawn for the last estimate of a
+    flush only."""
 
-    def __init__(self, cfg: RerunConfig):
-        import numpy as np
-        import rerun as rr
+    def __init__(self, cfg: RerunConfig, machines: dict[str, MachineConfig]):
+        import rerun  # noqa: F401 - fail at start (logged by the daemon) when rerun is missing
 
-        self.rr = rr
-        self.np = np
         self.cfg = cfg
-        self.rec = rr.RecordingStream(cfg.application_id)
-        self.rec.connect_grpc(cfg.url)
-        self.buf: dict[tuple, list] = {}
+        self.machines = machines
+        self.logs: dict = {}
+        self.estimates: dict[str, list] = {}
         self.sent = 0
-        self.errors = 0
+
+    def _log(self, machine: str):
+        log = self.logs.get(machine)
+        if log is None:
+            from monitor.sinks.rerun import RerunLog
+
+            mc = self.machines[machine]
+            angles = {p.name: p.angle_deg for p in mc.probe_info if p.angle_deg is not None}
+            log = self.logs[machine] = RerunLog(machine=machine, probes=mc.probes, probe_angles=angles,
+                                                grpc_url=self.cfg.url, application_id=self.cfg.application_id,
+                                                recording_id=machine)
+        return log
 
     def sample(self, machine: str, s: Sample) -> None:
-        b = self.buf.get((machine, s.probe))
-        if b is None:
-            b = self.buf[(machine, s.probe)] = [[], [], []]
-        b[0].append(s.t)
-        b[1].append(s.amplitude_um_pp)
-        b[2].append(s.phase_lag_deg)
+        self._log(machine).sample(s)
+        self.sent += 1
 
-    def text(self, machine: str, t: float, text: str, warn: bool = True) -> None:
-        rr = self.rr
-        self.rec.set_time("time", timestamp=t)
-        self.rec.log(f"{machine}/alarms", rr.TextLog(text, level=rr.TextLogLevel.WARN if warn else rr.TextLogLevel.INFO))
+    def estimate(self, machine: str, e) -> None:
+        if hasattr(e, "omega_rad_s"):  # a SpiralEstimate (a plug-in tracker's estimate is not drawn)
+            self.estimates.setdefault(machine, []).append(e)
+
+    def alarm(self, machine: str, rec: dict) -> None:
+        """An alarm record of the daemon (spiralwatch.alarm/1 fields) as a text log line."""
+        self._log(machine).alarm(SimpleNamespace(**{k: rec.get(k) for k in ("t", "kind", "state", "probes", "reason")}))
 
     def flush(self) -> None:
-        rr, np = self.rr, self.np
-        buf, self.buf = self.buf, {}
-        for (machine, probe), (ts, amp, ph) in buf.items():
-            idx = [rr.TimeColumn("time", timestamp=np.asarray(ts))]
-            base = f"{machine}/{probe}"
-            self.rec.send_columns(f"{base}/amplitude_um_pp", indexes=idx, columns=rr.Scalars.columns(scalars=np.asarray(amp)))
-            self.rec.send_columns(f"{base}/phase_lag_deg", indexes=idx, columns=rr.Scalars.columns(scalars=np.asarray(ph)))
-            self.sent += len(ts)
+        """Send every machine's buffer; a machine whose send fails does not stop the others
+        (the first error is raised at the end, for the daemon to count)."""
+        est, self.estimates = self.estimates, {}
+        first = None
+        for machine, log in self.logs.items():
+            try:
+                log.flush()
+                if machine in est:
+                    log.estimates(est[machine], spirals="last")
+            except Exception as err:  # noqa: BLE001
+                first = first or err
+        if first is not None:
+            raise first
 
     def close(self) -> None:
         try:
             self.flush()
-            self.rec.flush()
-            self.rec.disconnect()
-        except Exception:  # noqa: BLE001 - the viewer may be gone
-            pass
+        finally:
+            for log in self.logs.values():
+                try:
+                    log.close()
+                except Exception:  # noqa: BLE001 - the viewer may be gone
+                    pass
