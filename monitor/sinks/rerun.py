@@ -9,7 +9,10 @@ Layout (the default blueprint sent with the recording):
   cursor the estimated centre, the fitted spiral c + b exp(lambda (t - t0)) from the
   regime's onset to now and the predicted spiral half a period ahead (spiral confirmed);
   rerun's 2-D views are y-down, so a point is logged at (Re w, -Im w);
-* trends: amplitude (um pp), phase lag (deg) per probe, shaft speed (rpm);
+* trends: amplitude (um pp), phase lag (deg) per probe, shaft speed (rpm), over the whole
+  recording (rerun's default time axis shows only the minute before the cursor);
+* points and lines are sized in UI points, so they look the same at any zoom and amplitude;
+  ring labels are stacked on the diagonal nearest straight down, where they cannot overlap;
 * estimates: spiral period (min, only while a spiral is confirmed: the period of an
   unconfirmed rate is days long and flattens the plot), spiral rate omega (rad/s) and
   growth alpha (1/s), each with a +-2 sigma band;
@@ -35,6 +38,9 @@ TIMELINE = "time"
 _LEVEL = {"confirmed": rr.TextLogLevel.WARN, "limit": rr.TextLogLevel.ERROR, "step": rr.TextLogLevel.WARN,
           "probe": rr.TextLogLevel.WARN}
 _RING_COLOUR = [150, 150, 150]
+# Sizes in UI points (negative radii in rerun): the same on screen at any zoom and any
+# amplitude, so samples stay visible on a 200 um pp ring and rings stay hairlines.
+_UI_SAMPLE, _UI_CENTRE, _UI_RING, _UI_SPOKE, _UI_CURVE = -2.0, -4.0, -0.6, -0.4, -1.2
 _SAMPLE_COLOUR = [60, 110, 200]
 _FIT_COLOUR = [200, 0, 0]
 _PREDICT_COLOUR = [240, 150, 30]
@@ -121,13 +127,19 @@ class RerunLog:
         polars = [rrb.Spatial2DView(origin=f"/polar/{_part(p)}", name=f"polar {p} (um pp)",
                                     overrides={f"/polar/{_part(p)}/samples": everything})
                   for p in self.probes]
+        whole = rrb.TimeAxis(view_range=rrb.TimeRange(start=rrb.TimeRangeBoundary.infinite(),
+                                                       end=rrb.TimeRangeBoundary.infinite()))
+
+        def trend(origin, name):  # the whole recording (rerun's default shows the last minute)
+            return rrb.TimeSeriesView(origin=origin, name=name, axis_x=whole)
+
         trends = rrb.Vertical(
-            rrb.TimeSeriesView(origin="/trend/amplitude", name="1x amplitude (um pp)"),
-            rrb.TimeSeriesView(origin="/trend/phase_lag", name="phase lag (deg)"),
-            rrb.TimeSeriesView(origin="/speed", name="speed (rpm)"),
-            rrb.TimeSeriesView(origin="/estimate/period", name="spiral period (min), while confirmed"),
-            rrb.TimeSeriesView(origin="/estimate/spiral_rate", name="spiral rate omega (rad/s), +-2 sigma"),
-            rrb.TimeSeriesView(origin="/estimate/growth", name="growth alpha (1/s), +-2 sigma"),
+            trend("/trend/amplitude", "1x amplitude (um pp)"),
+            trend("/trend/phase_lag", "phase lag (deg)"),
+            trend("/speed", "speed (rpm)"),
+            trend("/estimate/period", "spiral period (min), while confirmed"),
+            trend("/estimate/spiral_rate", "spiral rate omega (rad/s), +-2 sigma"),
+            trend("/estimate/growth", "growth alpha (1/s), +-2 sigma"),
         )
         texts = rrb.Vertical(rrb.TextLogView(origin="/alarms", name="alarms and state changes"),
                              rrb.TextDocumentView(origin="/diagnosis", name="diagnosis"),
@@ -148,18 +160,20 @@ class RerunLog:
         p, ang = _part(probe), self.angles.get(probe, 0.0)
         th = np.exp(1j * np.linspace(0.0, 2 * np.pi, 181))
         self.rec.log(f"/polar/{p}/rings", rr.LineStrips2D([_xy(r * th) for r in radii], colors=[_RING_COLOUR],
-                                                          radii=[0.002 * outer]), static=True)
+                                                          radii=[_UI_RING]), static=True)
         lags = np.arange(0, 360, 30)
         u = lag_direction(lags, ang, self.orientation)
         self.rec.log(f"/polar/{p}/spokes", rr.LineStrips2D([_xy([0, outer * d]) for d in u], colors=[[215, 215, 215]],
-                                                           radii=[0.001 * outer]), static=True)
+                                                           radii=[_UI_SPOKE]), static=True)
         main = lags % 90 == 0
         self.rec.log(f"/polar/{p}/lag_labels", rr.Points2D(
             _xy(1.1 * outer * u[main]), labels=[f"{int(a)}° lag" for a in lags[main]], radii=[0.0],
             show_labels=True, colors=[[90, 90, 90]]), static=True)
-        lab = lag_direction(45.0, ang, self.orientation) * radii
+        diag = lag_direction(np.array([45.0, 135.0, 225.0, 315.0]), ang, self.orientation)
+        lab = diag[np.argmin(diag.imag)] * radii  # between two lag labels, the one nearest straight down:
+        # labels stacked vertically do not overlap, side by side they do
         self.rec.log(f"/polar/{p}/ring_labels", rr.Points2D(
-            _xy(lab), labels=[f"{r:g} um pp" for r in radii], radii=[0.0], show_labels=True,
+            _xy(lab), labels=[f"{r:g}" for r in radii[:-1]] + [f"{radii[-1]:g} um pp"], radii=[0.0], show_labels=True,
             colors=[[120, 120, 120]]), static=True)
 
     # ------------------------------------------------------------------ samples
@@ -173,7 +187,7 @@ class RerunLog:
         idx = _timestamps(t)
         p = _part(probe)
         self.rec.send_columns(f"/polar/{p}/samples", indexes=idx, columns=rr.Points2D.columns(
-            positions=_xy(w), radii=np.full(len(w), 0.004 * self._ring_max.get(probe, 1.0)),
+            positions=_xy(w), radii=np.full(len(w), _UI_SAMPLE),
             colors=np.tile(_SAMPLE_COLOUR, (len(w), 1))))
         self.rec.send_columns(f"/trend/amplitude/{p}", indexes=idx, columns=rr.Scalars.columns(scalars=amp))
         self.rec.send_columns(f"/trend/phase_lag/{p}", indexes=idx, columns=rr.Scalars.columns(scalars=lag))
@@ -248,7 +262,7 @@ class RerunLog:
             if ok.any():
                 self.rec.send_columns(f"/polar/{_part(probe)}/centre", indexes=_timestamps(t[ok]),
                                       columns=rr.Points2D.columns(positions=_xy(w[ok]),
-                                                                  radii=np.full(int(ok.sum()), 0.01 * self._r(probe))))
+                                                                  radii=np.full(int(ok.sum()), _UI_CENTRE)))
         for e in est if spirals == "all" else est[-1:]:
             self._spirals(e)
 
@@ -278,7 +292,7 @@ class RerunLog:
             ang = self.angles.get(probe, 0.0)
             past = np.linspace(0.0, e.t - e.t0, 200)
             ahead = (e.t - e.t0) + np.linspace(0.0, 0.5 * e.period_s if np.isfinite(e.period_s) else 0.0, 100)
-            width = [0.004 * self._r(probe)]
+            width = [_UI_CURVE]
             for name, tau, colour in (("spiral_fit", past, _FIT_COLOUR), ("spiral_predicted", ahead, _PREDICT_COLOUR)):
                 w = plot_vector(c + b * np.exp(lam * tau), ang, self.orientation)
                 self.rec.log(f"/polar/{p}/{name}", rr.LineStrips2D([_xy(w)], colors=[colour], radii=width))
