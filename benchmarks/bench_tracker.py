@@ -30,6 +30,7 @@
      returns along a straight line) to ``spiral ended``, on 40 cases (:func:`build_end_cases`).
 
     python benchmarks/bench_tracker.py [--workers 2] [--cases N] [--days-scale 1] [--json] [--list]
+        [--only 9,17] [--streams 7] [--no-runups] [--checkpoint-hours 0]
 
 Takes about 5 minutes on 2 cores.
 """
@@ -628,8 +629,14 @@ def issue12(opts):
     cases = build_gap_matrix()
     if opts.cases is not None:
         cases = cases[:: max(len(cases) // opts.cases, 1)][: opts.cases]
+    if opts.only is not None:
+        cases = [c for c in build_gap_matrix() if c["id"] in _ids(opts.only)] + cases * (opts.cases is not None)
+        cases = list({c["id"]: c for c in cases}.values())
     streams = no_spiral_streams(opts.days_scale)
-    jobs = ([("checkpoint", {"hours": opts.checkpoint_hours})] + [("runup", r) for r in runup_streams()]
+    if opts.streams is not None:
+        streams = [s for i, s in enumerate(streams) if i in _ids(opts.streams)]
+    jobs = ([("checkpoint", {"hours": opts.checkpoint_hours})] * (opts.checkpoint_hours > 0)
+            + [("runup", r) for r in runup_streams()] * (not opts.no_runups)
             + [("stream", s) for s in streams]
             + [("gap", c) for c in sorted(cases, key=lambda c: -c["period_s"] / c["dt_s"] * c["n_probes"])])
     wall = time.perf_counter()
@@ -645,7 +652,7 @@ def issue12(opts):
     gap = sorted([r for k, r in res if k == "gap"], key=lambda r: r["id"])
     st = [r for k, r in res if k == "stream"]
     ru = [r for k, r in res if k == "runup"]
-    ck = next(r for k, r in res if k == "checkpoint")
+    ck = next((r for k, r in res if k == "checkpoint"), {"bytes": 0, "encode_ms": 0.0, "restore_same": True})
     conf = [r for r in gap if r["confirmed"]]
     dir_acc = float(np.mean([r["direction_ok"] for r in conf])) if conf else math.nan
     big = [r for r in gap if r["snr"] >= 5]
@@ -714,6 +721,11 @@ def issue12(opts):
 # =========================================================================== main
 
 
+def _ids(text):
+    """The case indices of a comma-separated list ("9,17,40"; "" or "none": no case)."""
+    return {int(x) for x in text.split(",") if x.strip() and x.strip() != "none"}
+
+
 def _pct(a, q):
     a = np.sort(np.asarray(a, float))
     if a.size == 0:
@@ -735,11 +747,17 @@ def main(argv=None):
     ap.add_argument("--save", type=str, default=None, help="also write the JSON result to this file")
     ap.add_argument("--suite", choices=("issue12", "issue5"), default="issue12",
                     help="issue12: dropouts, quiet days, run-ups, checkpoint (default); issue5: the clean matrix")
-    ap.add_argument("--checkpoint-hours", type=float, default=24.0, help="hours at 1 Hz before the checkpoint")
+    ap.add_argument("--checkpoint-hours", type=float, default=24.0,
+                    help="hours at 1 Hz before the checkpoint (0: no checkpoint study)")
+    ap.add_argument("--only", type=str, default=None,
+                    help="issue12: run only these spiral cases, by id (\"9,17,40\"; with --cases, added to the subset)")
+    ap.add_argument("--streams", type=str, default=None,
+                    help="issue12: run only these quiet streams, by index 0-7 (\"7\"; \"none\": no stream)")
+    ap.add_argument("--no-runups", action="store_true", help="issue12: skip the speed-change streams")
     opts = ap.parse_args(argv)
     if opts.suite == "issue12" and not opts.list:
         return issue12(opts)
-    cases = build_matrix()
+    cases = build_matrix() if opts.suite == "issue5" else build_gap_matrix()
     if opts.list:
         for c in cases:
             print(json.dumps(c))

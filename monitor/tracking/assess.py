@@ -21,7 +21,30 @@ from .ekf import _complex_cov
 from .quality import speed_moves
 from .results import Forecast, SpiralEstimate, _fi, _num, _ro
 from .limitcycle import LIMIT_CYCLE
-from .states import CONFIRMED, STEADY, Evidence
+from .batch import fit_window, lambda_grid, screen
+from .states import CONFIRMED, STEADY, Evidence, PostGap
+
+
+def post_gap_test(T, Z, W, lam, cfg, X=None) -> PostGap:
+    """The rotation test on rows after a dropout alone: the spiral model (onset at the first
+    row; p_j, v_j free, so any piece of a spiral) against the same with omega = 0 (a motion
+    along a line), z = sqrt(2 (RSS0 - RSS1) / inflation) as in the regime's refit.
+
+    T, Z, W : cells of the rows (s, um, 1/um^2); lam : the regime's lambda (1/s, rad/s), a
+    start besides the best of a coarse grid; cfg : the TrackerConfig (search bounds).
+    A fit can turn inside a dropout (an alias of the regime's rotation across it): the data
+    after it alone must show the rotation, its direction and a compatible rate.
+    """
+    rows = W.sum(1) > 0
+    t_on = float(T[rows].min()) if rows.any() else float(np.nanmin(T))
+    span = max(float(T[rows].max()) - t_on, 1.0) if rows.any() else 1.0
+    starts = [lam] + screen(lambda_grid(span, cfg.omega_max, n_max=60), T, Z, W, t_on, 2, X=X)
+    f1 = fit_window(T, Z, W, onset=t_on, starts=starts, bounds=(-cfg.alpha_max, cfg.alpha_grow_max, cfg.omega_max),
+                    X=X)
+    st0 = [complex(f1.lam.real, 0.0), 0j, complex(-1.0 / span, 0.0), complex(-4.0 / span, 0.0)]
+    f0 = fit_window(T, Z, W, onset=t_on, starts=st0, bounds=(-cfg.alpha_max, cfg.alpha_grow_max, 0.0), X=X)
+    z = math.sqrt(max(2.0 * (f0.rss - f1.rss), 0.0) / max(f1.inflation, 1.0))
+    return PostGap(z=z, sign=1 if f1.lam.imag > 0 else -1, omega=float(f1.lam.imag), omega_std=f1.std_omega)
 
 
 class AssessMixin:
@@ -47,10 +70,31 @@ class AssessMixin:
         turned = om * max(t - on - self._gap_time(on, t), 0.0)
         # after a dropout that could hide 1/8 turn, the rotation must be seen again on twice the
         # angle the tests ask for (a fit can turn inside the dropout: docs/tracker.md, "Dropouts")
-        big = [b for a, b in self._reg.get("gaps", []) if b > on and om * (b - max(a, on)) >= math.pi / 4]
-        if big:
-            turned = min(turned, 0.5 * om * (t - big[-1]))
+        t_big = self._big_gap_end(om)
+        if t_big is not None:
+            turned = min(turned, 0.5 * om * (t - t_big))
         return self._reg["z_lr"], chi, turned, k
+
+    def _big_gap_end(self, om):
+        """End (s) of the last dropout after the onset that could hide 1/8 turn at |omega| =
+        ``om`` (rad/s), or None."""
+        on = self._reg["onset"]
+        big = [b for a, b in self._reg.get("gaps", []) if b > on and om * (b - max(a, on)) >= math.pi / 4]
+        return big[-1] if big else None
+
+    def _post_gap(self, om):
+        """The rotation test on the data after the last dropout that could hide 1/8 turn alone
+        (:func:`post_gap_test`), or None without such a dropout (or once a whole turn of data
+        follows it: then the regime's fit is dominated by what was seen after it)."""
+        t_big = self._big_gap_end(om)
+        if t_big is None or om * (self._t_x - t_big) >= 2 * math.pi:
+            return None
+        T, Z, W, K = self._window_arrays(t_big)
+        if K < 6:
+            return PostGap(0.0, 0, math.nan, math.inf)
+        des = self._speed_columns(t_big)
+        lam = complex(self._ekf.x[-2], self._ekf.x[-1])
+        return post_gap_test(T, Z, W, lam, self.config, X=des[0] if des is not None else None)
 
     def _rotating(self, j):
         """r_j = v_j / lambda and its complex variance (delta method)."""
@@ -82,10 +126,14 @@ class AssessMixin:
             change, se = self._win.speed_change(self._win.index(t_from))
             if speed_moves(change, se, self.config.speed_steady_rpm):
                 moved = change
+        om_ref = abs(om)  # a confirmed spiral: dropouts that could hide 1/8 turn at its rate
+        if self._sm.state == CONFIRMED and self._sm.confirmed_period:
+            om_ref = max(om_ref, 2 * math.pi / self._sm.confirmed_period)
+        post = self._post_gap(om_ref) if reg["moving"] else None
         ev = Evidence(t=t, z=z_w, chi=chi, k=k, omega=om, omega_std=math.sqrt(max(self._ekf.P[-1, -1], 0.0)),
                       turned=turned, moving=reg["moving"], adequate=reg["adequate"], prev_sign=reg.get("prev_sign", 0),
                       noise_ready=self._noise_ready(), age_s=t - reg["t_start"],
-                      data_s=t - max(reg["t_start"], self._last_gap_end()), speed_moved_rpm=moved)
+                      data_s=t - max(reg["t_start"], self._last_gap_end()), speed_moved_rpm=moved, post=post)
         was = self._sm.state
         out, forecast = self._sm.step(ev)
         if forecast:

@@ -14,6 +14,12 @@ the alarms of its transitions. Its rules (docs/tracker.md, "Detection states"):
 * ``ended``: a confirmed spiral whose regime has seen a quarter of the last confirmed
   period without rotation (or has no motion left), counting only data after the last
   dropout: a gap never ends a spiral.
+
+After a dropout that could hide 1/8 turn (inside the rotation), the regime's fit can turn
+inside the dropout, an alias of the rotation across it. The data after the dropout alone
+are then tested too (:class:`PostGap`): suspicion and confirmation need their z as well,
+the same direction and (confirmation) a rate compatible with the regime's; and a spiral
+does not end while they alone show its rotation.
 """
 
 from __future__ import annotations
@@ -28,6 +34,21 @@ STEADY, SUSPECTED, CONFIRMED = STATES
 
 
 @dataclass(frozen=True)
+class PostGap:
+    """The rotation test on the data after the last dropout alone: likelihood-ratio z, the
+    sign of omega, omega and its std (rad/s)."""
+
+    z: float
+    sign: int
+    omega: float
+    omega_std: float
+
+    def agrees(self, omega: float, omega_std: float) -> bool:
+        """The same direction as ``omega`` and a rate within 3 combined std of it."""
+        return self.sign * omega > 0 and abs(self.omega - omega) <= 3.0 * math.hypot(self.omega_std, omega_std)
+
+
+@dataclass(frozen=True)
 class Evidence:
     """What the last refit says, for the state machine.
 
@@ -37,7 +58,8 @@ class Evidence:
     omega at the previous refit; noise_ready : the noise is known; age_s : time since the
     regime started; data_s : time with data since the regime start or the last dropout,
     whichever is later; speed_moved_rpm : change of the speed over the stretch tested
-    (0 when steady).
+    (0 when steady); post : the test on the data after the last dropout that could hide
+    1/8 turn alone, or None.
     """
 
     t: float
@@ -54,6 +76,7 @@ class Evidence:
     age_s: float
     data_s: float
     speed_moved_rpm: float = 0.0
+    post: PostGap | None = None
 
 
 class StateMachine:
@@ -90,11 +113,15 @@ class StateMachine:
         om = abs(ev.omega)
         plausible = om >= math.pi / cfg.max_period_s and ev.turned >= math.pi * min(cfg.min_turn_confirm, 0.125)
         ready = ev.noise_ready and ev.k > 0 and ev.moving and plausible and not ev.speed_moved_rpm
-        suspect = ready and ev.z >= k_s and ev.chi >= self._chi2(cfg.p_suspect, 2 * ev.k)
+        z, post_ok = ev.z, True
+        if ev.post is not None and self.state != CONFIRMED:  # the data after the dropout alone, too
+            z = min(z, ev.post.z) if ev.post.sign * ev.omega > 0 else 0.0
+            post_ok = ev.post.agrees(ev.omega, ev.omega_std)
+        suspect = ready and z >= k_s and ev.chi >= self._chi2(cfg.p_suspect, 2 * ev.k)
         in_range = (om + 1.96 * ev.omega_std >= 2 * math.pi / cfg.max_period_s
                     and om - 1.96 * ev.omega_std <= 2 * math.pi / cfg.min_period_s)
-        confirm = (suspect and ev.adequate and ev.z >= k_c and ev.chi >= self._chi2(cfg.p_confirm, 2 * ev.k)
-                   and ev.turned >= 2 * math.pi * cfg.min_turn_confirm and in_range)
+        confirm = (suspect and ev.adequate and z >= k_c and ev.chi >= self._chi2(cfg.p_confirm, 2 * ev.k)
+                   and ev.turned >= 2 * math.pi * cfg.min_turn_confirm and in_range and post_ok)
         return suspect, confirm, ready
 
     def step(self, ev: Evidence):
@@ -119,7 +146,7 @@ class StateMachine:
                 self.suspect_dir = sgn  # direction changed: the suspicion starts over
                 self.direction = _dir(sgn)
                 out.append(("", ""))  # a change without an alarm
-            elif ev.speed_moved_rpm or not (ready and ev.z >= k_s * 0.75):
+            elif ev.speed_moved_rpm or not (ready and min(ev.z, ev.post.z if ev.post else ev.z) >= k_s * 0.75):
                 self.reset()
                 why = (f"the speed changed by {ev.speed_moved_rpm:.0f} rpm: the vector turns with the speed, "
                        "not with a hot spot" if ev.speed_moved_rpm else
@@ -136,13 +163,18 @@ class StateMachine:
                 if confirm:  # the hysteresis period only from a fit that would confirm
                     self.confirmed_period = 2 * math.pi / abs(ev.omega)
                 forecast = True
-            elif not ev.speed_moved_rpm:
+            elif not ev.speed_moved_rpm and not self._post_rotates(ev, cur):
                 quarter = 0.25 * (self.confirmed_period or 0.0)
                 if (ev.age_s >= quarter or not ev.moving) and ev.data_s >= quarter:
                     self.reset()
                     out.append(("ended", f"spiral ended: the vector no longer turns (likelihood-ratio z = "
                                          f"{ev.z:.1f}, {ev.data_s / 60:.0f} min of data without rotation)"))
         return out, forecast
+
+    def _post_rotates(self, ev: Evidence, cur: int) -> bool:
+        """The data after the last dropout alone still show the rotation (direction ``cur``):
+        the spiral has not ended, whatever the regime's fit across the dropout says."""
+        return ev.post is not None and ev.post.sign == cur and ev.post.z >= self.thresholds[0]
 
     def to_dict(self) -> dict:
         return {"state": self.state, "direction": self.direction, "suspect_dir": self.suspect_dir,
