@@ -28,6 +28,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from monitor.apps.cluster import map_tasks
 from monitor.io.atomic import atomic_path
 from spiralwatch_errors import SpiralwatchError
 
@@ -179,35 +180,6 @@ class FleetResult:
         return pd.DataFrame(self.rows, columns=list(COLUMNS))
 
 
-def dask_client(scheduler: str | None, workers: int):
-    import dask
-    from distributed import Client, LocalCluster
-
-    if scheduler:
-        try:
-            return Client(scheduler, timeout="10s"), scheduler
-        except (OSError, TimeoutError) as err:
-            raise FleetError(f"Dask scheduler {scheduler!r} is unreachable: {err}") from err
-    with dask.config.set(_local_worker_config()):
-        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                               dashboard_address=None, silence_logs=40)
-    return Client(cluster), f"LocalCluster({workers})"
-
-
-def _local_worker_config() -> dict:
-    """Dask settings of the LocalCluster's workers. Two Dask defaults made one worker 1.3 to
-    1.5x slower than the serial loop on this CPU-bound work (bench_fleet.py, docs/fleet.md):
-    ``MALLOC_TRIM_THRESHOLD_=65536`` in the workers' environment (glibc hands freed memory
-    back to the system at once, so numpy's many temporary arrays fault their pages in
-    again: about 1.2x), and the statistical profiler (a stack sample of the task thread
-    every 10 ms: about 1.1x). Both are for long-lived shared clusters; here they are off."""
-    import dask
-
-    env = {k: v for k, v in (dask.config.get("distributed.nanny.pre-spawn-environ", {}) or {}).items()
-           if k != "MALLOC_TRIM_THRESHOLD_"}
-    return {"distributed.worker.profile.enabled": False, "distributed.nanny.pre-spawn-environ": env}
-
-
 def run_fleet(archive_dir, *, mapping=(), scheduler: str | None = None, workers: int | None = None,
               progress=None) -> FleetResult:
     """Analyse every recording of ``archive_dir``.
@@ -228,34 +200,14 @@ def run_fleet(archive_dir, *, mapping=(), scheduler: str | None = None, workers:
     rels = [p.relative_to(root).as_posix() for p in paths]
     machines = [machine_for(r, mapping) for r in rels]
     t0 = time.perf_counter()
-    items = []
     if workers is None:
         workers = os.cpu_count() or 1
     if workers < 0:
         raise FleetError(f"workers={workers} must be >= 0")
-    if workers == 0 and not scheduler:
-        for i, (p, r, m) in enumerate(zip(paths, rels, machines), 1):
-            items.append(analyse(str(p), r, m))
-            if progress:
-                progress(i, len(paths), r)
-        cluster = "serial"
-    elif paths:
-        from distributed import as_completed
-
-        client, cluster = dask_client(scheduler, workers)
-        try:
-            futures = client.map(analyse, [str(p) for p in paths], rels, machines, pure=False)
-            for i, fut in enumerate(as_completed(futures), 1):
-                item = fut.result()
-                items.append(item)
-                if progress:
-                    progress(i, len(paths), item["relative_path"])
-        finally:
-            cluster_obj = getattr(client, "cluster", None)
-            client.close()
-            if cluster_obj is not None:
-                cluster_obj.close()
-    else:
+    items, cluster = map_tasks(analyse, [(str(p), r, m) for p, r, m in zip(paths, rels, machines)],
+                               scheduler=scheduler, workers=workers, progress=progress,
+                               name=lambda it: it["relative_path"])
+    if not paths and cluster != "serial":
         cluster = "none (no recordings)"
     items.sort(key=lambda it: it["relative_path"])
     return FleetResult(archive=str(root), items=tuple(items), cluster=cluster, seconds=time.perf_counter() - t0)

@@ -29,6 +29,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 import model
+from monitor.apps.cluster import map_tasks
 from spiralwatch_errors import ModelError
 
 SCHEMA = "spiralwatch.diagnose.uncertainty/1"
@@ -126,29 +127,6 @@ def run_draws(spec, observations, n: int, *, ranges: UncertaintyRanges | None = 
     ranges = ranges or UncertaintyRanges()
     nominal = one_draw(spec, observations, None, ranges, hotspots, mechanisms)
     seeds = [seed + i for i in range(n)]
-    draws = []
-    if workers == 0 and not scheduler:
-        for i, s in enumerate(seeds, 1):
-            draws.append(one_draw(spec, observations, s, ranges, hotspots, mechanisms))
-            if progress:
-                progress(i, n, f"draw {s}")
-    else:
-        from distributed import as_completed
-
-        from monitor.apps.fleet import dask_client
-
-        client, _ = dask_client(scheduler, workers)
-        try:
-            futs = client.map(one_draw, [spec] * n, [observations] * n, seeds, [ranges] * n, [hotspots] * n,
-                              [mechanisms] * n, pure=False)
-            for i, f in enumerate(as_completed(futs), 1):
-                draws.append(f.result())
-                if progress:
-                    progress(i, n, "draw")
-        finally:
-            cl = getattr(client, "cluster", None)
-            client.close()
-            if cl is not None:
-                cl.close()
-    draws.sort(key=lambda d: d["seed"])
+    draws, _ = map_tasks(one_draw, [(spec, observations, s, ranges, hotspots, mechanisms) for s in seeds],
+                         scheduler=scheduler, workers=workers, progress=progress, name=lambda d: f"draw {d['seed']}")
     return UncertaintyResult(nominal=nominal, draws=tuple(draws), ranges=ranges)

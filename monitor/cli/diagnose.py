@@ -33,8 +33,13 @@ def _args(p):
     p.add_argument("--machine", default=None, metavar="MACHINE",
                    help=f"shipped machine name ({', '.join(model.available_machines())}) or a machine file path; "
                         "default: the machine named in the recording's metadata")
-    p.add_argument("--whatif", metavar="MOD.toml", type=Path,
-                   help="modification file (docs/diagnosis.md): new threshold at rated speed and new chart")
+    p.add_argument("--whatif", metavar="MOD.toml", type=Path, action="append", default=[],
+                   help="modification file (docs/diagnosis.md): new threshold at rated speed and new chart for the "
+                        "identified explanation; repeat for several (a table)")
+    p.add_argument("--sweep", metavar="KEY=START:STOP:N", action="append", default=[],
+                   help="what-ifs of one modification field over a range, e.g. bearing.DE.kxx_factor+kyy_factor="
+                        "0.5:2:7:log, pedestal.END.mass_factor=0.5:2:4, heat.ratio_factor=0.2,0.5; START:STOP:N "
+                        "(evenly), START:STOP:N:log (geometric) or V1,V2,...; repeatable (docs/cli.md)")
     p.add_argument("--min-segment", type=float, default=20.0, metavar="MIN",
                    help="shortest steady-speed piece analysed, minutes (default 20)")
     p.add_argument("--max-period", type=float, default=12.0, metavar="H",
@@ -48,9 +53,11 @@ def _args(p):
     p.add_argument("--uncertainty-sd", type=_sd_pair, default=(0.1, 0.1), metavar="B,P",
                    help="log-normal standard deviations of every bearing/seal coefficient and of every pedestal "
                         "value (default 0.1,0.1: about +-10 %%)")
-    p.add_argument("--scheduler", metavar="ADDRESS", help="--uncertainty on this Dask scheduler (tcp://host:8786)")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="--uncertainty and the what-ifs on this Dask scheduler (tcp://host:8786)")
     p.add_argument("--workers", type=_int_type("--workers", 0, 64), default=0, metavar="N",
-                   help="--uncertainty on a local Dask cluster of N worker processes (default 0: serial)")
+                   help="--uncertainty and the what-ifs on a local Dask cluster of N worker processes "
+                        "(default 0: serial)")
     add_json_option(p)
 
 
@@ -89,11 +96,11 @@ def cmd_diagnose(args) -> int:
 
     if not args.recording.exists():
         raise CliError(f"recording {str(args.recording)!r} does not exist")
-    mod = None
-    if args.whatif is not None:
-        from monitor.diagnosis.whatif import load_modification
+    mods = []
+    if args.whatif or args.sweep:  # every file and sweep checked before the long part
+        from monitor.diagnosis.whatif import load_modification, sweep_modifications
 
-        mod = load_modification(args.whatif)
+        mods = [load_modification(w) for w in args.whatif] + [m for sw in args.sweep for m in sweep_modifications(sw)]
     rec = read_any(args.recording)
     if args.machine is None:  # as replay and report: the machine the recording names
         args.machine = rec.metadata.machine if rec.metadata is not None and rec.metadata.machine else None
@@ -121,24 +128,39 @@ def cmd_diagnose(args) -> int:
     else:
         diag = diagnose(system, obs, hotspots=hot, mechanisms=mechs)
         verdict = diag.reason
-    wi = None
-    if mod is not None:
+    study = None
+    if mods:
         if diag is None or diag.summary is None:
-            warnings.append("--whatif: no identified explanation to evaluate the modification for")
+            warnings.append("--whatif/--sweep: no identified explanation to evaluate the modifications for")
             warn(warnings[-1])
         else:
-            from monitor.diagnosis.whatif import what_if
+            from monitor.apps.whatifs import run_whatifs
+            from monitor.cli.fleet import _Bar
 
             s = diag.summary
-            wi = what_if(args.machine, system, s.hotspots, s.mechanism, s.q, s.p, mod)
+            bar = _Bar("what-ifs")
+            try:
+                study = run_whatifs(args.machine, system, s.hotspots, s.mechanism, s.q, s.p, mods,
+                                    scheduler=args.scheduler, workers=args.workers, progress=bar)
+            finally:
+                bar.close()
+    wi = study.results[0] if study is not None else None  # the first: as /2 had for its one --whatif
+    if study is not None and len(mods) == 1 and wi is None:
+        raise CliError(f"--whatif: {study.errors[0]}")
     unc = None
     if args.uncertainty and obs:
         from monitor.apps.uncertainty import UncertaintyRanges, run_draws
 
+        from monitor.cli.fleet import _Bar
+
         b, pd_ = args.uncertainty_sd
-        unc = run_draws(args.machine, obs, args.uncertainty, hotspots=hot, mechanisms=mechs,
-                        ranges=UncertaintyRanges(bearing_sd=b, pedestal_sd=pd_),
-                        scheduler=args.scheduler, workers=args.workers)
+        bar = _Bar("uncertainty")
+        try:
+            unc = run_draws(args.machine, obs, args.uncertainty, hotspots=hot, mechanisms=mechs,
+                            ranges=UncertaintyRanges(bearing_sd=b, pedestal_sd=pd_),
+                            scheduler=args.scheduler, workers=args.workers, progress=bar)
+        finally:
+            bar.close()
     elif args.uncertainty:
         warnings.append("--uncertainty: no spiral observation to diagnose")
         warn(warnings[-1])
@@ -153,11 +175,14 @@ def cmd_diagnose(args) -> int:
             "reason": verdict,
             "diagnosis": diag.to_dict() if diag is not None else None,
             "whatif": wi.to_dict() if wi is not None else None,
+            "whatif_study": study.to_dict() if study is not None else None,
             "uncertainty": unc.to_dict() if unc is not None else None,
             "warnings": warnings,
         })
         return 0
-    print(_text_report(args, system, rows, diag, verdict, wi, t_ref))
+    print(_text_report(args, system, rows, diag, verdict, wi if len(mods) == 1 else None, t_ref))
+    if study is not None and len(mods) > 1:
+        print(_whatif_table(study.to_dict()))
     if unc is not None:
         print(_uncertainty_text(unc))
     return 0
@@ -175,6 +200,29 @@ def _uncertainty_text(unc) -> str:
         qd = d[key]
         if qd:
             out.append(f"  {label}: {qd['p50']:.3g} (90 %: {qd['p05']:.3g} - {qd['p95']:.3g}, {qd['n']} draws)")
+    return "\n".join(out)
+
+
+def _whatif_table(d: dict) -> str:
+    """The what-if table of a ``spiralwatch.whatif.study/1`` dict."""
+    ex = d["explanation"]
+    out = ["", f"what-ifs for {'+'.join(ex['hotspots'])} / {ex['mechanism']} (q = {ex['q_per_s']:.3g} 1/s, "
+           f"p = {ex['p']:.3g}) at rated {d['rated_speed_rpm']:.0f} rpm; {d['n']} modifications, {d['cluster']}, "
+           f"{d['seconds']:.1f} s"]
+    tab = []
+    for r in [d["as_built"], *d["rows"]]:
+        if r["error"]:
+            tab.append([r["name"], "-", "-", "-", "-", "-", "-", f"error: {r['error']}"])
+            continue
+        stable = {True: "yes", False: "NO", None: "-"}[r["stable_at_rated"]]
+        tab.append([r["name"], _fmt(r["h_star_rated"]), _fmt(r["h_rated"]), _fmt(r["margin_rated"], ".2f"),
+                    _fmt(100 * r["h_star_change"] if r["h_star_change"] is not None else None, "+.1f"), stable,
+                    _fmt(r["first_unstable_rpm"], ".0f", "none"), r["direction_rated"] or "-"])
+    out.append(_table(["modification", "h* rated", "h rated", "margin", "h* change %", "stable", "grows from rpm",
+                       "direction"], tab, "lrrrrlrl"))
+    for r in d["results"]:
+        for n in (r or {}).get("unavailable", []):
+            out.append(f"  {r['name']}: unavailable: {n}")
     return "\n".join(out)
 
 
@@ -255,7 +303,7 @@ def _text_report(args, system, rows, diag, verdict, wi, t_ref) -> str:
     if wi is not None:
         d = wi.to_dict()
         out.append("")
-        out.append(f"what-if: {d['name'] or args.whatif} ({'; '.join(d['changes']) or 'no change'})")
+        out.append(f"what-if: {d['name'] or d['source']} ({'; '.join(d['changes']) or 'no change'})")
         for n in d["notes"] + [f"unavailable: {u}" for u in d["unavailable"]]:
             out.append(f"  {n}")
         for key in ("before", "after"):

@@ -27,7 +27,8 @@ def _args(p):
 class _Bar:
     """``[#####.....] 12/40 name`` on stderr, only when stderr is a terminal."""
 
-    def __init__(self):
+    def __init__(self, label: str = "fleet"):
+        self.label = label
         self.on = bool(getattr(sys.stderr, "isatty", lambda: False)())
         self.width = 0
 
@@ -35,7 +36,7 @@ class _Bar:
         if not self.on:
             return
         k = int(20 * done / max(total, 1))
-        line = f"\rfleet [{'#' * k}{'.' * (20 - k)}] {done}/{total} {name[-40:]}"
+        line = f"\r{self.label} [{'#' * k}{'.' * (20 - k)}] {done}/{total} {name[-40:]}"
         self.width = max(self.width, len(line))
         sys.stderr.write(line.ljust(self.width))
         sys.stderr.flush()

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from monitor.cli import CliError, add_json_option, command, emit_json
+from monitor.cli import CliError, _int_type, add_json_option, command, emit_json
 from monitor.cli.extract import add_slow_roll_options, slow_roll_from_args, slow_roll_recording
 
 
@@ -27,6 +27,9 @@ def _args(p):
                    help="modification file (format in docs/report.md and monitor/diagnosis/whatif.py); repeat for several. "
                         "Default: one study with the heat input halved")
     p.add_argument("--no-whatif", action="store_true", help="no what-if study at all")
+    p.add_argument("--workers", type=_int_type("--workers", 0, 64), default=0, metavar="N",
+                   help="the what-ifs on a local Dask cluster of N worker processes (default 0: serial)")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="the what-ifs on this Dask scheduler (tcp://host:8786)")
     p.add_argument("--campbell-points", type=int, default=36, metavar="N",
                    help="speeds of the Campbell diagram, 0 to 1.5 x rated (default 36; 0 skips it)")
     p.add_argument("--polar", choices=("bently", "fixed"), default="bently",
@@ -77,7 +80,7 @@ def cmd_report(args) -> int:
     with slow_roll_recording(args.recording, slow_roll_from_args(args)) as (recording, slow_roll):
         rep = build_report(recording, args.machine, modifications=mods, default_whatif=not args.no_whatif,
                            campbell_points=args.campbell_points, orientation=args.polar,
-                           progress=_stderr_progress())
+                           progress=_stderr_progress(), whatif_workers=args.workers, scheduler=args.scheduler)
     write_report(rep, out)
     pdf = print_pdf(out, out.with_suffix(".pdf"), chromium=chromium) if args.pdf else None
     if args.json:

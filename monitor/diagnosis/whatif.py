@@ -186,6 +186,95 @@ def load_modification(path) -> Modification:
     return parse_modification(read_toml(p, "modification file", WhatIfError), str(p))
 
 
+# --------------------------------------------------------------------------- sweeps
+
+SWEEP_TABLES = ("bearing", "pedestal", "span", "heat")
+MAX_SWEEP = 1000
+
+
+def sweep_values(text: str, where: str) -> list[float]:
+    """``START:STOP:N`` (N evenly spaced, ends included), ``START:STOP:N:log`` (geometric) or
+    ``V1,V2,...`` as floats; a malformed value is a :class:`WhatIfError` naming it."""
+    def num(x):
+        try:
+            v = float(x)
+        except ValueError:
+            raise WhatIfError(f"{where}: {x.strip()!r} is not a number") from None
+        if not math.isfinite(v):
+            raise WhatIfError(f"{where}: {x.strip()!r} must be finite")
+        return v
+
+    if ":" in text:
+        parts = text.split(":")
+        if len(parts) not in (3, 4) or (len(parts) == 4 and parts[3].strip() not in ("lin", "log")):
+            raise WhatIfError(f"{where}: {text!r}: use START:STOP:N, START:STOP:N:log or V1,V2,...")
+        a, b = num(parts[0]), num(parts[1])
+        try:
+            n = int(parts[2])
+        except ValueError:
+            raise WhatIfError(f"{where}: N={parts[2].strip()!r} must be a whole number") from None
+        if not 2 <= n <= MAX_SWEEP:
+            raise WhatIfError(f"{where}: N={n} must be in [2, {MAX_SWEEP}]")
+        if len(parts) == 4 and parts[3].strip() == "log":
+            if a <= 0 or b <= 0:
+                raise WhatIfError(f"{where}: a log sweep needs START and STOP > 0 (got {a:g}, {b:g})")
+            return np.geomspace(a, b, n).tolist()
+        return np.linspace(a, b, n).tolist()
+    vals = [num(x) for x in text.split(",") if x.strip()]
+    if not vals or len(vals) > MAX_SWEEP:
+        raise WhatIfError(f"{where}: {text!r}: give 1 to {MAX_SWEEP} values")
+    return vals
+
+
+def sweep_modifications(text: str) -> list[Modification]:
+    """The modifications of a one-parameter sweep ``KEY=VALUES`` (``--sweep``).
+
+    KEY names fields of the modification format (module docstring), one table at a time:
+
+    * ``bearing.NAME.FIELD[+FIELD...]``: FIELD a coefficient (kxx ... myy, set) or
+      ``<coeff>_factor``, e.g. ``bearing.DE.kxx_factor+kyy_factor`` (the DE bearing's direct
+      stiffnesses scaled together);
+    * ``pedestal.BEARING.FIELD[+FIELD...]``: kx, ky, cx, cy, mass (mx, my) or ``*_factor``;
+    * ``span.BEARING.shift_m``; ``heat.ratio_factor``.
+
+    VALUES: ``START:STOP:N``, ``START:STOP:N:log`` or ``V1,V2,...`` (:func:`sweep_values`).
+    Point i is the modification setting every FIELD to value i; each is validated as a
+    modification file would be, so an out-of-range value names the sweep and the field.
+    """
+    where = f"--sweep {text!r}"
+    key, sep, values = text.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise WhatIfError(f"{where}: use KEY=START:STOP:N (e.g. bearing.DE.kxx_factor+kyy_factor=0.5:2:7:log)")
+    table, _, rest = key.partition(".")
+    if table not in SWEEP_TABLES:
+        raise WhatIfError(f"{where}: {table!r} is not a sweepable table; use one of {', '.join(SWEEP_TABLES)}")
+    if table == "heat":
+        if rest != "ratio_factor":
+            raise WhatIfError(f"{where}: the heat key is heat.ratio_factor (got {key!r})")
+        name, fields = None, ["ratio_factor"]
+    else:
+        name, dot, field = rest.rpartition(".")
+        fields = [f.strip() for f in field.split("+")]
+        if not dot or not name or not all(fields):
+            raise WhatIfError(f"{where}: {key!r}: use {table}.NAME.FIELD (e.g. {table}."
+                              + ("DE.kxx_factor" if table == "bearing" else "DE.shift_m" if table == "span"
+                                 else "DE.mass_factor") + ")")
+        if table == "span" and fields != ["shift_m"]:
+            raise WhatIfError(f"{where}: the span field is shift_m (got {field!r})")
+    vals = sweep_values(values, where)
+    out = []
+    for v in vals:
+        if table == "heat":
+            data = {"heat": {"ratio_factor": v}}
+        elif table == "span":
+            data = {"span": {"bearing": name, "shift_m": v}}
+        else:
+            data = {table: [{("name" if table == "bearing" else "bearing"): name, **{f: v for f in fields}}]}
+        out.append(parse_modification({"name": f"{key} = {v:.4g}", **data}, where))
+    return out
+
+
 # --------------------------------------------------------------------------- TOML writing
 
 
@@ -336,6 +425,33 @@ def _coef_array(current, value, where):
     return np.full(len(cur), float(value))
 
 
+def _check_names(bearings, mod: Modification) -> None:
+    """Every bearing, seal and pedestal ``mod`` names is one of ``bearings`` (else WhatIfError)."""
+    tags = {b.tag: b for b in bearings}
+    src = f"{mod.source}: " if mod.source and mod.source != "<modification>" else ""
+    for ch in mod.bearings:
+        if ch["name"] not in tags:
+            raise WhatIfError(f"{src}[[bearing]] {ch['name']!r}: no such bearing or seal (have: {', '.join(tags)})")
+    for ch in mod.pedestals:
+        if ch["bearing"] not in tags:
+            raise WhatIfError(f"{src}[[pedestal]] {ch['bearing']!r}: no such bearing (have: {', '.join(tags)})")
+        if tags[ch["bearing"]].pedestal is None:
+            raise WhatIfError(f"{src}[[pedestal]]: bearing {ch['bearing']!r} has no pedestal in this machine")
+
+
+def check_targets(spec, mods) -> None:
+    """Fail early: every bearing and pedestal the modifications ``mods`` name exists in the
+    machine ``spec`` (one error naming the first that does not and its source), so a sweep
+    stops at start rather than in every task. Machines without an FE description pass
+    (:func:`apply_modification` reports what it cannot apply)."""
+    path = _machine_path(spec)
+    if path is None or path.suffix == ".npz" or not any(m.bearings or m.pedestals for m in mods):
+        return
+    bearings = model.load_rotor(path).bearings
+    for m in mods:
+        _check_names(bearings, m)
+
+
 def apply_modification(spec, mod: Modification):
     """The modified machine: (RotorSystem, notes, unavailable)."""
     notes, unavailable = [], []
@@ -366,11 +482,10 @@ def apply_modification(spec, mod: Modification):
                     raise WhatIfError(f"[span]: the modified machine is invalid: {err}") from err
     else:
         rotor = model.load_rotor(path)
+    _check_names(rotor.bearings, mod)
     tags = {b.tag: i for i, b in enumerate(rotor.bearings)}
     bearings = list(rotor.bearings)
     for ch in mod.bearings:
-        if ch["name"] not in tags:
-            raise WhatIfError(f"[[bearing]] {ch['name']!r}: no such bearing or seal (have: {', '.join(tags)})")
         i = tags[ch["name"]]
         b = bearings[i]
         coeffs = {k: np.asarray(v, float).copy() for k, v in b.coeffs.items()}
@@ -386,12 +501,8 @@ def apply_modification(spec, mod: Modification):
                 raise WhatIfError(f"[[bearing]] {ch['name']!r}: {kk} would be negative")
         bearings[i] = replace(b, coeffs=coeffs)
     for ch in mod.pedestals:
-        if ch["bearing"] not in tags:
-            raise WhatIfError(f"[[pedestal]] {ch['bearing']!r}: no such bearing (have: {', '.join(tags)})")
         i = tags[ch["bearing"]]
         b = bearings[i]
-        if b.pedestal is None:
-            raise WhatIfError(f"[[pedestal]]: bearing {ch['bearing']!r} has no pedestal in this machine")
         pd = b.pedestal
         vals = {"mx": pd.mx, "my": pd.my, "kx": pd.kx, "ky": pd.ky, "cx": pd.cx, "cy": pd.cy}
         for k, v in ch.items():
@@ -425,6 +536,7 @@ class WhatIfResult:
     def to_dict(self) -> dict:
         return {
             "name": self.modification.name,
+            "source": self.modification.source,
             "changes": self.modification.describe(),
             "hotspots": list(self.hotspots),
             "mechanism": self.mechanism,
@@ -471,6 +583,36 @@ def _study(system, hotspots, mechanism, q, p, speeds_rpm, rated_rpm, heat_factor
     }
 
 
+def study_grid(system, mod: Modification, speeds_rpm=None) -> tuple[float, np.ndarray]:
+    """(rated speed rpm, chart speeds rpm) of a what-if on ``system``: ``speeds_rpm``, else the
+    modification's [analysis] speeds_rpm, else 5-150 % of rated in 60 steps."""
+    rated = system.rated_speed / RPM if system.rated_speed else None
+    if rated is None:
+        raise WhatIfError(f"machine {system.name!r} has no rated speed: a what-if needs one")
+    speeds = speeds_rpm if speeds_rpm is not None else (mod.speeds_rpm or np.linspace(0.05 * rated, 1.5 * rated, 60))
+    return float(rated), np.asarray(speeds, float)
+
+
+def baseline_study(system, hotspots, mechanism, q, p, rated_rpm, speeds_rpm) -> dict:
+    """The "before" half of a what-if: the unmodified machine (shared by every modification
+    evaluated on the same chart speeds)."""
+    return _study(system, hotspots, mechanism_name(mechanism), q, p, speeds_rpm, rated_rpm, 1.0)
+
+
+def modified_study(spec, hotspots, mechanism, q, p, mod: Modification, rated_rpm, speeds_rpm,
+                   before: dict) -> WhatIfResult:
+    """The "after" half: rebuild ``spec`` with ``mod`` applied and study it next to ``before``
+    (:func:`baseline_study` on the same speeds). Needs no unmodified RotorSystem, so a Dask
+    worker can run it from plain arguments."""
+    mechanism = mechanism_name(mechanism)
+    new, notes, unavailable = apply_modification(spec, mod)
+    for nm in hotspots:
+        new.hotspot(nm)
+    after = _study(new, hotspots, mechanism, q, p, speeds_rpm, rated_rpm, mod.heat_ratio_factor)
+    return WhatIfResult(mod, tuple(hotspots), mechanism, float(q), float(p), float(rated_rpm), before, after,
+                        tuple(notes), tuple(unavailable))
+
+
 def what_if(spec, system, hotspots, mechanism, q, p, mod: Modification, *, speeds_rpm=None) -> WhatIfResult:
     """Threshold, margin and unstable ranges before and after ``mod``.
 
@@ -481,18 +623,9 @@ def what_if(spec, system, hotspots, mechanism, q, p, mod: Modification, *, speed
     hotspots, mechanism, q, p : the diagnosed explanation (h = p W^(k+1) / q)
     mod : Modification
     """
-    mechanism = mechanism_name(mechanism)
-    rated = system.rated_speed / RPM if system.rated_speed else None
-    if rated is None:
-        raise WhatIfError(f"machine {system.name!r} has no rated speed: a what-if needs one")
-    speeds = speeds_rpm if speeds_rpm is not None else (mod.speeds_rpm or np.linspace(0.05 * rated, 1.5 * rated, 60))
-    new, notes, unavailable = apply_modification(spec, mod)
-    for nm in hotspots:
-        new.hotspot(nm)
-    before = _study(system, hotspots, mechanism, q, p, speeds, rated, 1.0)
-    after = _study(new, hotspots, mechanism, q, p, speeds, rated, mod.heat_ratio_factor)
-    return WhatIfResult(mod, tuple(hotspots), mechanism, float(q), float(p), float(rated), before, after,
-                        tuple(notes), tuple(unavailable))
+    rated, speeds = study_grid(system, mod, speeds_rpm)
+    before = baseline_study(system, hotspots, mechanism, q, p, rated, speeds)
+    return modified_study(spec, hotspots, mechanism, q, p, mod, rated, speeds, before)
 
 
 def limit_cycle_what_if(spec, system, mod: Modification, speeds_rpm, mechanism: str, h0: float, law, *,

@@ -110,7 +110,7 @@ def _stage(progress, text):
 
 
 def build_report(recording, machine=None, *, modifications=(), default_whatif=True, campbell_points=36,
-                 orientation="bently", progress=None, _compute_only=False) -> Report:
+                 orientation="bently", progress=None, whatif_workers=0, scheduler=None, _compute_only=False) -> Report:
     """Build the HTML report of ``recording`` (MCAP or CSV).
 
     Parameters
@@ -127,6 +127,9 @@ def build_report(recording, machine=None, *, modifications=(), default_whatif=Tr
         lag drawn against rotation; default) or fixed (0 deg lag on +x, lag clockwise).
     progress : callable(str), optional
         Called with a stage name.
+    whatif_workers, scheduler :
+        Where the what-ifs run (:func:`monitor.apps.whatifs.run_whatifs`): 0 and None
+        serially, else a LocalCluster of that many workers or the Dask scheduler.
     """
     import model
     from monitor.apps.replay import replay
@@ -190,16 +193,23 @@ def build_report(recording, machine=None, *, modifications=(), default_whatif=Tr
     if system is not None and diag is not None:
         _stage(progress, "stability chart")
         _lead_chart(ctx)
-        if ctx.lead is not None and system.rated_speed:
-            from monitor.diagnosis.whatif import what_if
+        if ctx.lead is not None and system.rated_speed and mods:
+            from monitor.apps.cluster import ClusterError
+            from monitor.apps.whatifs import run_whatifs
 
-            for mod in mods:
-                _stage(progress, f"what-if {mod.name or mod.source}")
-                try:
-                    wi = what_if(spec, system, ctx.lead.hotspots, ctx.lead.mechanism, ctx.lead.q, ctx.lead.p, mod)
-                    ctx.whatifs.append((wi, not user_mods))
-                except SpiralwatchError as err:
-                    ctx.whatif_errors.append(f"{mod.name or mod.source}: {err}")
+            _stage(progress, f"what-ifs ({len(mods)})")
+            try:  # the path of diagnose --whatif/--sweep (docs/fleet.md); an error stays with its modification
+                study = run_whatifs(spec, system, ctx.lead.hotspots, ctx.lead.mechanism, ctx.lead.q, ctx.lead.p,
+                                    mods, workers=whatif_workers, scheduler=scheduler, check=False)
+                for mod, wi, err in zip(mods, study.results, study.errors):
+                    if wi is not None:
+                        ctx.whatifs.append((wi, not user_mods))
+                    else:
+                        ctx.whatif_errors.append(f"{mod.name or mod.source}: {err}")
+            except ClusterError:
+                raise  # an unreachable scheduler stops the command (one error line), not just the section
+            except SpiralwatchError as err:
+                ctx.whatif_errors.append(str(err))
     if system is not None and campbell_points:
         _stage(progress, "Campbell diagram")
         top = 1.5 * system.rated_speed if system.rated_speed else 1.3 * max(o.speed_rpm for o in obs) * RPM if obs \
