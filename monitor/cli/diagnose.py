@@ -1,4 +1,4 @@
-"""``spiralwatch diagnose RECORDING [--machine MACHINE] [--whatif MOD.toml] [--json]``.
+"""``spiralwatch diagnose RECORDING [--machine MACHINE] [--whatif MOD.toml]... [--sweep KEY=VALUES]... [--json]``.
 
 From a recording (MCAP or CSV) to "which hot spot, which heat-input mechanism":
 

@@ -132,6 +132,49 @@ def read_checkpoint(checkpoint_dir) -> dict | None:
     return d
 
 
+def read_machine_state(checkpoint_dir, name: str) -> dict | None:
+    """Machine ``name``'s state in the checkpoint of ``checkpoint_dir`` (None when it has
+    none or it cannot be read: logged, never raised)."""
+    path = Path(checkpoint_dir) / CHECKPOINT_NAME
+    try:
+        head = json.loads(path.read_text())
+        ref = (head.get("machines") or {}).get(name)
+        if not isinstance(ref, dict):
+            return None
+        if head.get("schema") in _OLD_SCHEMAS:  # machines inline
+            return ref
+        if head.get("schema") != CHECKPOINT_SCHEMA or not ref.get("file"):
+            return None
+        return json.loads((Path(checkpoint_dir) / ref["file"]).read_text())
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError, AttributeError) as err:
+        log.warning("machine %s: the checkpoint in %s cannot be read (%s); not adopted", name, checkpoint_dir, err)
+        return None
+
+
+def adoptable_state(patterns, own_dir, name: str):
+    """``(state, directory)`` of machine ``name`` from the other daemons' checkpoint
+    directories matching the glob ``patterns`` (``[daemon] adopt_from``), the one with the
+    newest sample time, or None. ``own_dir`` is never adopted from."""
+    import glob
+
+    own = Path(own_dir).resolve()
+    best = None
+    for pat in patterns:
+        for d in sorted(glob.glob(pat)):
+            d = Path(d)
+            if not d.is_dir() or d.resolve() == own:
+                continue
+            st = read_machine_state(d, name)
+            if st is None or "tracker" not in st:
+                continue
+            newest = max((float(t) for t in (st.get("last_t") or {}).values()), default=-1e300)
+            if best is None or newest > best[0]:
+                best = (newest, st, d)
+    return None if best is None else best[1:]
+
+
 def _encode_machine(tracker: TrackerAdapter, fields: dict) -> bytes:
     """The machine file's bytes (runs in a worker thread)."""
     return dumps_chunked({"tracker": tracker.to_dict(), **fields}).encode()
@@ -298,6 +341,14 @@ class Checkpointing:
             tracker = None
             restored = False
             st = (ck or {}).get("machines", {}).get(mc.name)
+            if st is None and self.config.adopt_from:  # new to this daemon: did it move from another one?
+                found = adoptable_state(self.config.adopt_from, self.config.checkpoint_dir, mc.name)
+                if found is not None:
+                    st, where = found
+                    st = {**st, "replay_from": None}  # that file is in the other daemon's recordings
+                    self.ck_stats["adopted"] = self.ck_stats.get("adopted", 0) + 1
+                    log.info("machine %s: tracker state adopted from the checkpoint in %s (the machine moved "
+                             "partition)", mc.name, where)
             if st is not None and "tracker" in st:
                 same = st.get("tracker_options") == mc.tracker and st.get("tracker", {}).get("class") == mc.tracker_class
                 if same:

@@ -127,6 +127,9 @@ class NatsConfig:
     connect_timeout_s: float = 3.0
     publish_results: bool = False  # estimates, states, alarms to spiralwatch.<site>.<machine>.results.<kind>
     results_interval_s: float = 1.0  # at most one estimate per machine per interval
+    claim_machines: bool = True  # claim each owned machine in a KV bucket; refuse one another daemon holds
+    claims_bucket: str = "spiralwatch_claims"
+    claim_ttl_s: float = 15.0  # a claim not renewed (every ttl/3) lapses after this
 
 
 @dataclass(frozen=True)
@@ -176,6 +179,7 @@ class DaemonConfig:
     http: HttpConfig | None = None
     partition: tuple | None = None  # (i, n): this daemon owns the machines with partition_of(name, n) == i
     fleet_machines: int = 0  # [[machine]] tables in the file (machines owned: len(machines))
+    adopt_from: tuple = ()  # glob patterns of other daemons' checkpoint dirs (a machine that moved partition)
 
     def machine(self, name: str) -> MachineConfig:
         for m in self.machines:
@@ -412,7 +416,7 @@ def parse_config(data: dict, *, base: Path | str = ".", source: str = "<config>"
     dm = _get(data, "daemon", src, "table", {})
     w = f"{src}, [daemon]"
     _check_keys(dm, w, {"checkpoint_dir", "checkpoint_interval_s", "flush_interval_s", "replay_on_start",
-                        "log_level", "partition", "owns"})
+                        "log_level", "partition", "owns", "adopt_from"})
     part_text = partition if partition is not None else _get(dm, "partition", w, "str", None)
     part = None if part_text is None else parse_partition(part_text, w if partition is None else "--partition")
     owns = _get(dm, "owns", w, "strlist", None)
@@ -422,7 +426,14 @@ def parse_config(data: dict, *, base: Path | str = ".", source: str = "<config>"
     def _path(b: Path, text: str) -> Path:  # "{partition}" in a path: this daemon's partition number
         return _resolve(b, text.replace("{partition}", str(part[0])) if part is not None else text)
 
-    ck_dir = _path(base, _get(dm, "checkpoint_dir", w, "str", "state"))
+    ck_text = _get(dm, "checkpoint_dir", w, "str", "state")
+    ck_dir = _path(base, ck_text)
+    # where a machine new to this daemon may have left its tracker state (docs/fleet.md): by
+    # default the other partitions' directories of a "{partition}" checkpoint_dir
+    adopt = _get(dm, "adopt_from", w, "strlist", None)
+    if adopt is None:
+        adopt = [ck_text.replace("{partition}", "*")] if "{partition}" in ck_text else []
+    adopt_from = tuple(str(_resolve(base, g)) for g in adopt)
     ck_int = _get(dm, "checkpoint_interval_s", w, "float", 30.0, gt=0)
     fl_int = _get(dm, "flush_interval_s", w, "float", 1.0, gt=0)
     replay = _get(dm, "replay_on_start", w, "bool", True)
@@ -594,7 +605,8 @@ def parse_config(data: dict, *, base: Path | str = ".", source: str = "<config>"
     return DaemonConfig(source=src, machines=tuple(machines), checkpoint_dir=ck_dir, checkpoint_interval_s=ck_int,
                         flush_interval_s=fl_int, replay_on_start=replay, log_level=level, limits=limits, tcp=tcp,
                         opcua=tuple(opcua), tail=tuple(tails), nats=nats, mcap=mcap, rerun=rerun,
-                        alarms_path=alarms_path, http=http, partition=part, fleet_machines=fleet_machines)
+                        alarms_path=alarms_path, http=http, partition=part, fleet_machines=fleet_machines,
+                        adopt_from=adopt_from)
 
 
 def _parse_nats(t, w: str, names) -> NatsConfig:
@@ -608,7 +620,7 @@ def _parse_nats(t, w: str, names) -> NatsConfig:
         _fail(w, f"url = {kw['url']!r} must start with nats:// or tls://")
     if kw["site"] != "*" and not _TOKEN.match(kw["site"]):
         _fail(w, f"site = {kw['site']!r}: one subject token (letters, digits, '_', '-') or \"*\"")
-    for k in ("stream", "consumer_prefix"):
+    for k in ("stream", "consumer_prefix", "claims_bucket"):
         if not _TOKEN.match(kw[k]):
             _fail(w, f"{k} = {kw[k]!r}: letters, digits, '_' and '-' only")
     tokens = {}

@@ -72,7 +72,8 @@ def health_report(d) -> tuple[str, dict]:
     now = time.monotonic()
     stalled = now - d.loop_beat > max(5.0, 5 * d.config.flush_interval_s)
     down = [s.name for s in d.sources if not s.connected]
-    status = "unhealthy" if (not d.running or stalled) else "degraded" if down else "ok"
+    refused = sorted(m for s in d.sources for m in (s.status().get("ownership_conflicts") or {}))
+    status = "unhealthy" if (not d.running or stalled) else "degraded" if down or refused else "ok"
     details = {
         "uptime_s": round(now - d.t0, 3),
         "queue_depth": d.queued,
@@ -89,6 +90,8 @@ def health_report(d) -> tuple[str, dict]:
         details["problem"] = "the ingest loop has not run for %.1f s" % (now - d.loop_beat)
     elif down:
         details["problem"] = "source(s) down: " + ", ".join(down)
+    elif refused:  # claims.py: the first claim holds
+        details["problem"] = "machine(s) owned by another daemon, not tracked here: " + ", ".join(refused)
     return status, details
 
 

@@ -44,6 +44,7 @@ import asyncio
 import json
 import logging
 
+from monitor.apps.daemon.claims import Claims
 from monitor.apps.daemon.config import NatsConfig
 from monitor.apps.daemon.errors import DaemonError
 from monitor.apps.daemon.sources import Source
@@ -95,6 +96,8 @@ class NatsSource(Source):
         self._reserved = 0  # places held by fetches under way
         self.in_flight_max = 0
         self._room = asyncio.Event()
+        self.claims = (Claims(cfg.claims_bucket, cfg.claim_ttl_s, getattr(daemon.config, "source", ""))
+                       if cfg.claim_machines else None)  # who else owns a machine (claims.py)
 
     # ------------------------------------------------------------------ connection
 
@@ -136,9 +139,13 @@ class NatsSource(Source):
                 raise DaemonError(f"[sources.nats]: stream {cfg.stream!r} does not exist on {cfg.url!r} "
                                   "(create_stream = false)") from None
             await js.add_stream(name=cfg.stream, subjects=["spiralwatch.>"])
+        if self.claims is not None:
+            await self.claims.open(js)
         subs = {}
         for name in self.daemon.machines:
             durable = consumer_name(cfg, name)
+            if self.claims is not None and not await self.claims.claim(name, f"{cfg.stream}.{durable}"):
+                continue  # another daemon owns it: never two readers of one consumer
             want = ConsumerConfig(durable_name=durable, filter_subject=filter_subject(cfg, name),
                                   ack_policy=AckPolicy.EXPLICIT, deliver_policy=DeliverPolicy.ALL,
                                   ack_wait=cfg.ack_wait_s, max_ack_pending=cfg.max_ack_pending, max_deliver=-1)
@@ -153,6 +160,8 @@ class NatsSource(Source):
                     want.deliver_policy, want.opt_start_seq = DeliverPolicy.BY_START_SEQUENCE, floor + 1
             await js.add_consumer(cfg.stream, want)
             subs[name] = await js.pull_subscribe_bind(durable=durable, stream=cfg.stream)
+        if self.claims is not None:
+            self.claims.start_renewing()
         return subs
 
     async def start(self) -> None:
@@ -170,14 +179,15 @@ class NatsSource(Source):
             self._pub_task = asyncio.create_task(self._publisher(), name="nats results")
 
     def address(self):
+        refused = self.claims.conflicts if self.claims is not None else {}
         return {"url": self.cfg.url, "stream": self.cfg.stream,
-                "consumers": [consumer_name(self.cfg, n) for n in self.daemon.machines]}
+                "consumers": [consumer_name(self.cfg, n) for n in self.daemon.machines if n not in refused]}
 
     def status(self) -> dict:
         return {**super().status(), "url": self.cfg.url, "received": self.received, "redelivered": self.redelivered,
                 "acked": self.acked, "in_flight": self.in_flight, "in_flight_max": self.in_flight_max,
                 "waiting_ack": sum(len(v) for v in self.processed.values()),
-                "results_published": self.published}
+                "results_published": self.published, **(self.claims.status() if self.claims is not None else {})}
 
     # ------------------------------------------------------------------ reading
 
@@ -363,6 +373,8 @@ class NatsSource(Source):
         if self._ack_task is not None:
             await asyncio.gather(self._ack_task, return_exceptions=True)
         nc = self.nc
+        if self.claims is not None and nc is not None and not nc.is_closed:
+            await self.claims.release()  # a successor may claim the machines at once
         if nc is not None and not nc.is_closed:
             for subj, data in self._out:
                 try:
