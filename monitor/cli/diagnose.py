@@ -39,7 +39,7 @@ def _args(p):
     p.add_argument("--sweep", metavar="KEY=START:STOP:N", action="append", default=[],
                    help="what-ifs of one modification field over a range, e.g. bearing.DE.kxx_factor+kyy_factor="
                         "0.5:2:7:log, pedestal.END.mass_factor=0.5:2:4, heat.ratio_factor=0.2,0.5; START:STOP:N "
-                        "(evenly), START:STOP:N:log (geometric) or V1,V2,...; repeatable (docs/cli.md)")
+                        "(evenly), START:STOP:N:log (geometric) or V1,V2,...; repeatable (docs/fleet.md)")
     p.add_argument("--min-segment", type=float, default=20.0, metavar="MIN",
                    help="shortest steady-speed piece analysed, minutes (default 20)")
     p.add_argument("--max-period", type=float, default=12.0, metavar="H",
