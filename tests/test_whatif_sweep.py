@@ -127,6 +127,14 @@ def test_cli_bad_sweep_is_one_line(tmp_path):
     assert err.startswith("spiralwatch: error: --sweep 'bearing.DE.kxx_factor=1:2:many'") and "'many'" in err
 
 
+def test_cli_report_bad_sweep_is_one_line_before_the_replay(tmp_path):
+    rec = tmp_path / "r.csv"
+    rec.write_text("x\n")  # never read: the sweep is checked first
+    rc, _, err = _main("report", str(rec), "--machine", "demo_sr", "-o", str(tmp_path / "r.html"),
+                       "--sweep", "heat.ratio_factor=0.5:2:3:geom")
+    assert rc == 2 and err.count("\n") == 1 and "'0.5:2:3:geom'" in err and not (tmp_path / "r.html").exists()
+
+
 def test_cli_sweep_and_whatifs_table_and_json(tmp_path):
     rec = ROOT / "recordings" / "displacement_backward.mcap"
     if not rec.exists():

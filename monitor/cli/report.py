@@ -26,6 +26,9 @@ def _args(p):
     p.add_argument("--whatif", metavar="MOD.toml", type=Path, action="append", default=[],
                    help="modification file (format in docs/report.md and monitor/diagnosis/whatif.py); repeat for several. "
                         "Default: one study with the heat input halved")
+    p.add_argument("--sweep", metavar="KEY=START:STOP:N", action="append", default=[],
+                   help="what-ifs of one modification field over a range, as diagnose --sweep (docs/fleet.md); "
+                        "repeatable")
     p.add_argument("--no-whatif", action="store_true", help="no what-if study at all")
     p.add_argument("--workers", type=_int_type("--workers", 0, 64), default=0, metavar="N",
                    help="the what-ifs on a local Dask cluster of N worker processes (default 0: serial)")
@@ -71,10 +74,11 @@ def cmd_report(args) -> int:
         if chromium is None:
             raise CliError("--pdf needs headless Chromium, which was not found on PATH (Debian/Ubuntu: "
                            "apt-get install chromium; or set SPIRALWATCH_CHROMIUM to the browser binary)")
-    if args.whatif:
-        from monitor.diagnosis.whatif import load_modification
+    if args.whatif or args.sweep:
+        from monitor.diagnosis.whatif import load_modification, sweep_modifications
 
         mods = [load_modification(w) for w in args.whatif]  # errors before the long replay
+        mods += [m for sw in args.sweep for m in sweep_modifications(sw)]
     else:
         mods = []
     with slow_roll_recording(args.recording, slow_roll_from_args(args)) as (recording, slow_roll):
