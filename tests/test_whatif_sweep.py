@@ -13,7 +13,6 @@ import numpy as np
 import pytest
 
 import model
-from monitor.apps.cluster import ClusterError
 from monitor.apps.whatifs import run_whatifs
 from monitor.diagnosis.whatif import WhatIfError, parse_modification, sweep_modifications
 
@@ -98,16 +97,10 @@ def test_cluster_equals_serial_and_errors_are_rows(demo):
     assert a["results"][4]["after"]["chart"]["speeds_rpm"][0] == 1000.0  # its own grid, its own "before"
 
 
-def test_unknown_bearing_and_unreachable_scheduler_fail_at_start(demo):
+def test_unknown_bearing_fails_at_start(demo):
     q, p = _qp(demo)
     with pytest.raises(WhatIfError, match=r"--sweep 'bearing.XX.kxx_factor=1,2': \[\[bearing\]\] 'XX': no such"):
         run_whatifs("demo_sr", demo, HOT, "velocity", q, p, sweep_modifications("bearing.XX.kxx_factor=1,2"))
-    with socket.socket() as s:  # a port nothing listens on
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    with pytest.raises(ClusterError, match=f"Dask scheduler 'tcp://127.0.0.1:{port}' is unreachable"):
-        run_whatifs("demo_sr", demo, HOT, "velocity", q, p, sweep_modifications("heat.ratio_factor=1"),
-                    scheduler=f"tcp://127.0.0.1:{port}")
 
 
 def _main(*argv):
@@ -125,6 +118,14 @@ def test_cli_bad_sweep_is_one_line(tmp_path):
     rc, _, err = _main("diagnose", str(rec), "--machine", "demo_sr", "--sweep", "bearing.DE.kxx_factor=1:2:many")
     assert rc == 2 and err.count("\n") == 1
     assert err.startswith("spiralwatch: error: --sweep 'bearing.DE.kxx_factor=1:2:many'") and "'many'" in err
+    with socket.socket() as s:  # a port nothing listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    # checked before the recording is read (this one is not a recording) and the diagnosis runs
+    rc, _, err = _main("diagnose", str(rec), "--machine", "demo_sr", "--sweep", "heat.ratio_factor=0.5",
+                       "--scheduler", f"tcp://127.0.0.1:{port}")
+    assert rc == 2 and err.count("\n") == 1 and "Traceback" not in err
+    assert err.startswith(f"spiralwatch: error: Dask scheduler 'tcp://127.0.0.1:{port}' is unreachable")
 
 
 def test_cli_report_bad_sweep_is_one_line_before_the_replay(tmp_path):

@@ -33,6 +33,13 @@ def dask_client(scheduler: str | None, workers: int):
     return Client(cluster), f"LocalCluster({workers})"
 
 
+def check_scheduler(scheduler: str) -> None:
+    """Connect to the scheduler at ``scheduler`` and close again: a command that will need it
+    after a long computation fails at start instead (one :class:`ClusterError`)."""
+    client, _ = dask_client(scheduler, 0)
+    client.close()
+
+
 def _local_worker_config() -> dict:
     """Dask settings of the LocalCluster's workers. Two Dask defaults made one worker 1.3 to
     1.5x slower than the serial loop on this CPU-bound work (bench_fleet.py, docs/fleet.md):

@@ -101,6 +101,10 @@ def cmd_diagnose(args) -> int:
         from monitor.diagnosis.whatif import load_modification, sweep_modifications
 
         mods = [load_modification(w) for w in args.whatif] + [m for sw in args.sweep for m in sweep_modifications(sw)]
+    if args.scheduler and (mods or args.uncertainty):  # unreachable: one error now, not after the diagnosis
+        from monitor.apps.cluster import check_scheduler
+
+        check_scheduler(args.scheduler)
     rec = read_any(args.recording)
     if args.machine is None:  # as replay and report: the machine the recording names
         args.machine = rec.metadata.machine if rec.metadata is not None and rec.metadata.machine else None
