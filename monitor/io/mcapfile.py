@@ -449,6 +449,32 @@ def _decode_metadata(d) -> Metadata:
                     source=str(d.get("source") or ""), description=str(d.get("description") or ""), extra=extra)
 
 
+_DECODE = json.JSONDecoder().decode  # what json.loads uses for a str with no options
+
+
+def _loads(data: bytes):
+    """json.loads(data): a message starting with "{" and no NUL second byte is UTF-8 for
+    json.detect_encoding, so it is decoded directly (no encoding sniffing per message)."""
+    if data[:1] == b"{" and data[1:2] != b"\x00":
+        return _DECODE(data.decode("utf-8", "surrogatepass"))
+    return json.loads(data)
+
+
+def _fast_row(d):
+    """The sample tuple of a ``/vibration/1x`` message whose fields are all present and of the
+    plain types (float numbers, a non-empty probe and quality string), else None: the same
+    values :func:`_num` and :func:`_str` give, without their checks per field."""
+    try:
+        t, probe, a = d["t_s"], d["probe"], d["amplitude_um_pp"]
+        phi, speed, quality = d["phase_lag_deg"], d["speed_rpm"], d["quality"]
+    except KeyError:
+        return None
+    if (type(t) is float and type(a) is float and type(phi) is float and type(speed) is float
+            and type(probe) is str and probe and type(quality) is str):
+        return (t, probe, a, phi, speed, quality)
+    return None
+
+
 def _iter_raw(path, counter: ReadCounter, probes=None):
     """(topic, t, kind, payload) in file order; kind 'sample' payloads are validated
     tuples, 'event' Event, 'metadata' Metadata, 'truth' dict, 'other' decoded JSON dict
@@ -475,20 +501,19 @@ def _iter_raw(path, counter: ReadCounter, probes=None):
                 continue
             n += 1
             counter.messages = n
-            where = f"message {n}"
             ch = channels.get(rec.channel_id)
             if ch is None:
-                counter.reject("malformed message", f"{where} (channel {rec.channel_id} was never declared)")
+                counter.reject("malformed message", f"message {n} (channel {rec.channel_id} was never declared)")
                 continue
             topic = ch.topic
             counter.topics[topic] = counter.topics.get(topic, 0) + 1
             builtin = topic in BUILTIN_SCHEMAS
             try:
-                d = json.loads(rec.data)
+                d = _loads(rec.data)
             except (ValueError, UnicodeDecodeError, RecursionError) as err:
                 if builtin:
                     why = "JSON nested too deeply" if isinstance(err, RecursionError) else "not JSON"
-                    counter.reject("malformed message", f"{where} ({topic}: {why})")
+                    counter.reject("malformed message", f"message {n} ({topic}: {why})")
                 else:
                     yield topic, rec.log_time / 1e9, "other", rec.data
                 continue
@@ -499,27 +524,35 @@ def _iter_raw(path, counter: ReadCounter, probes=None):
                 if not isinstance(d, dict):
                     raise TypeError("not a JSON object")
                 if d.get("version") != SCHEMA_VERSION:
-                    counter.reject("unsupported version", f"{where} ({topic}: version {d.get('version')!r})")
+                    counter.reject("unsupported version", f"message {n} ({topic}: version {d.get('version')!r})")
+                    continue
+                if topic == TOPIC_VECTORS:
+                    row = _fast_row(d)
+                    if row is None:  # the general decoding (ints, nulls, missing or mistyped fields)
+                        t = _num(d, "t_s") if "t_s" in d else rec.log_time / 1e9
+                        probe = _str(d, "probe")
+                        if not probe:
+                            raise TypeError("empty probe name")
+                        row = (t, probe, _num(d, "amplitude_um_pp"), _num(d, "phase_lag_deg"),
+                               _num(d, "speed_rpm"), _str(d, "quality"))
+                    why = validator.reason(*row)  # = validator.check(*row, f"message {n}")
+                    if why is None:
+                        validator.record(*row)
+                        yield topic, row[0], "sample", row
+                    else:
+                        counter.reject(why, f"message {n}")
                     continue
                 t = _num(d, "t_s") if "t_s" in d else rec.log_time / 1e9
-                if topic == TOPIC_VECTORS:
-                    probe = _str(d, "probe")
-                    if not probe:
-                        raise TypeError("empty probe name")
-                    row = (t, probe, _num(d, "amplitude_um_pp"), _num(d, "phase_lag_deg"), _num(d, "speed_rpm"),
-                           _str(d, "quality"))
-                    if validator.check(*row, where):
-                        yield topic, t, "sample", row
-                elif topic == TOPIC_EVENTS:
+                if topic == TOPIC_EVENTS:
                     kind = _str(d, "kind")
                     if kind not in EVENT_KINDS:
-                        counter.reject("unknown event kind", f"{where} (kind {kind!r})")
+                        counter.reject("unknown event kind", f"message {n} (kind {kind!r})")
                         continue
                     v = d.get("value")
                     if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float))):
                         raise TypeError("value is not a number")
                     if not math.isfinite(t):
-                        counter.reject("nan", where)
+                        counter.reject("nan", f"message {n}")
                         continue
                     yield topic, t, "event", Event(t, kind, None if v is None else float(v), str(d.get("text") or ""))
                 elif topic == TOPIC_METADATA:
@@ -537,7 +570,7 @@ def _iter_raw(path, counter: ReadCounter, probes=None):
                     yield topic, t, "state", d
             except (KeyError, TypeError, ValueError, AttributeError, OverflowError, RecursionError) as err:
                 what = f"missing field {err}" if isinstance(err, KeyError) else str(err)[:200]
-                counter.reject("malformed message", f"{where} ({topic}: {what})")
+                counter.reject("malformed message", f"message {n} ({topic}: {what})")
     finally:
         counter.truncated = scan.truncated
         counter.lost = scan.lost_text()

@@ -55,16 +55,24 @@ def _inner_records(buf: bytes):
     ends inside a record (partial chunk)."""
     out = []
     pos, n = 0, len(buf)
+    view = memoryview(buf)
+    head, msg = struct.Struct("<BQ").unpack_from, struct.Struct("<HIQQ").unpack_from
+    message, MESSAGE = Message, Opcode.MESSAGE
     while pos < n:
         if pos + 9 > n:
             return out, False
-        op, ln = struct.unpack_from("<BQ", buf, pos)
+        op, ln = head(buf, pos)
         end = pos + 9 + ln
         if end > n:
             return out, False
-        rec = _parse_body(op, memoryview(buf)[pos + 9:end])
-        if rec is not None:
-            out.append(rec)
+        if op == MESSAGE and ln >= 22:  # the common record, as _parse_body reads it
+            cid, seq, lt, pt = msg(buf, pos + 9)
+            out.append(message(channel_id=cid, log_time=lt, data=bytes(view[pos + 31:end]), publish_time=pt,
+                               sequence=seq))
+        else:
+            rec = _parse_body(op, view[pos + 9:end])
+            if rec is not None:
+                out.append(rec)
         pos = end
     return out, True
 
