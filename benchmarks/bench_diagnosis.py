@@ -386,6 +386,13 @@ def _timed(cmd, repeat):
     return best
 
 
+# what `spiralwatch diagnose` imports before it computes anything: the command line with its
+# plugins, then the reader, the diagnosis, the summary's and the limit-circle fit's modules
+_IMPORTS = ("import monitor.cli as c; c._load_plugins(); import monitor.io.csvfile, monitor.diagnosis.diagnosis, "
+            "monitor.diagnosis.observe, monitor.diagnosis.limitfit, monitor.tracking.batch, model.stability, "
+            "model.campbell, scipy.optimize")
+
+
 def speed(repeat=3):
     """Wall and CPU of ``spiralwatch diagnose`` on recordings of three speed segments.
 
@@ -407,6 +414,7 @@ def speed(repeat=3):
     _timed(exe + ["simulate", str(tmp / "survey.toml"), "-o", str(tmp / "survey.mcap")], 1)
     recs.append(("simulated 3-speed, one slip ring", tmp / "survey.mcap"))
     base = _timed(exe + ["--help"], repeat)
+    imports = _timed([sys.executable, "-c", _IMPORTS], repeat)
     rows = []
     from monitor.diagnosis.observe import observations_from_recording
     from monitor.io.csvfile import read_any
@@ -426,12 +434,16 @@ def speed(repeat=3):
         rows.append({"recording": name, "wall_s": wall, "cpu_s": cpu, "ratio_to_startup": wall / base[0],
                      "read_s": t1 - t0, "observe_s": t2 - t1, "diagnose_s": t3 - t2, "diagnose_summary_s": t4 - t3,
                      "answer": None if d.answer is None else f"{d.answer[0]} / {d.answer[1]}"})
-    return {"startup_wall_s": base[0], "startup_cpu_s": base[1], "repeat": repeat, "rows": rows, "target_wall_s": 2.0}
+    return {"startup_wall_s": base[0], "startup_cpu_s": base[1], "imports_wall_s": imports[0], "imports_cpu_s": imports[1],
+            "repeat": repeat, "rows": rows, "target_wall_s": 2.0}
 
 
 def _print_speed(sp):
     print(f"diagnose speed (best of {sp['repeat']} runs; baseline: CLI start-up 'spiralwatch --help' "
           f"{sp['startup_wall_s']:.2f} s wall, {sp['startup_cpu_s']:.2f} s CPU; target <= {sp['target_wall_s']:g} s wall)")
+    if sp.get("imports_wall_s") is not None:
+        print(f"  of which imports (start-up plus the modules diagnose loads, no computing): "
+              f"{sp['imports_wall_s']:.2f} s wall, {sp['imports_cpu_s']:.2f} s CPU")
     print("| recording | wall (s) | CPU (s) | wall / start-up | read | observe | diagnose | + summary | answer |")
     print("|---|---|---|---|---|---|---|---|---|")
     for r in sp["rows"]:

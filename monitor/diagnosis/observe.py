@@ -176,18 +176,30 @@ def _saturation_within(ts, Zs, fit, *, n_sigma=5.0):
     sig = np.where(np.asarray(fit.sigma_um) > 0, fit.sigma_um, 1.0)
     ts_scale = max(float(tau[-1]), 1.0)
 
+    # per probe j, z_j = c_j + b_j g(tau) by linear least squares over its finite samples, in
+    # the centred form (b_j = sum (g - mean g)* (z - mean z) / sum |g - mean g|^2, the same
+    # solution as lstsq of [1, g]), all probes at once; residuals in probe order, real then
+    # imaginary parts of each
+    w = ok.astype(float)
+    nj = np.maximum(w.sum(0), 1.0)
+    Zf = np.where(ok, Zs, 0.0)
+    z_mean = Zf.sum(0) / nj
+    keep = ok.T.ravel()  # (probe, sample) order
+
     def resid(x):
         lam0, beta = complex(x[0], x[1]) / ts_scale, complex(x[2], x[3]) / ts_scale**2
         with np.errstate(over="ignore", invalid="ignore"):
             g = np.exp(lam0 * tau + 0.5 * beta * tau**2)
-        out = []
-        for j in range(Zs.shape[1]):
-            m = ok[:, j]
-            A = np.column_stack([np.ones(int(m.sum())), g[m]])
-            coef = np.linalg.lstsq(A, Zs[m, j], rcond=None)[0]
-            r = (Zs[m, j] - A @ coef) / sig[j]
-            out += [r.real, r.imag]
-        r = np.concatenate(out)
+            dg = g[:, None] - (w.T @ g / nj)[None, :]
+            dg = np.where(ok, dg, 0.0)
+            dz = np.where(ok, Zf - z_mean, 0.0)
+            den = np.sum(np.abs(dg) ** 2, axis=0)
+            b = np.sum(np.conj(dg) * dz, axis=0) / np.where(den > 0, den, np.inf)
+            r = ((dz - b * dg) / sig).T.ravel()[keep].reshape(-1)
+        # real and imaginary parts per probe, as the residual vector of one probe after another
+        counts = ok.sum(0)
+        parts = np.split(r, np.cumsum(counts)[:-1])
+        r = np.concatenate([np.concatenate([q.real, q.imag]) for q in parts])
         return np.where(np.isfinite(r), r, 1e6)
 
     x0 = np.array([fit.alpha_per_s * ts_scale, fit.omega_rad_s * ts_scale, 0.0, 0.0])
