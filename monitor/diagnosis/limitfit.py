@@ -178,9 +178,11 @@ class SaturationFit:
         }
 
 
-def _threshold(system, W, names, mechanism, q):
-    """(h*, omega*, probe radius per unit largest orbit) of the governing mode at W."""
-    prob = ReducedProblem(system, W, names)
+def _threshold(system, W, names, mechanism, q, prob=None):
+    """(h*, omega*, probe radius per unit largest orbit) of the governing mode at W.
+
+    ``prob``: the ReducedProblem at W of ``names`` to use (it does not depend on q), or None."""
+    prob = ReducedProblem(system, W, names) if prob is None else prob
     h, om, shapes, _ = thresholds_at(prob, mechanism, q)
     if not math.isfinite(h[0]):
         return math.nan, math.nan, None
@@ -192,8 +194,9 @@ def _threshold(system, W, names, mechanism, q):
 def _q_from_period(system, W, names, mechanism, period_s, q0=1e-3):
     """q for which the neutral mode at W turns with ``period_s`` (omega* ~ q at fixed h*)."""
     q = q0
+    prob = ReducedProblem(system, W, names)  # one per speed: only q changes between the iterations
     for _ in range(20):
-        h, om, ratio = _threshold(system, W, names, mechanism, q)
+        h, om, ratio = _threshold(system, W, names, mechanism, q, prob)
         if ratio is None or om == 0:
             return math.nan, h, om, ratio
         q_new = q * 2 * math.pi / (abs(om) * period_s)  # the period scales as 1 / q
@@ -328,12 +331,15 @@ def fit_saturation(system, observations, mechanism: str, *, hotspots=None, law: 
     cycles = []  # the limit cycles of the last exact() evaluation (the prediction at the estimate)
 
     def exact(x):
-        """model.limit.limit_cycle and the exact thermal growth rate."""
+        """model.limit.limit_cycle and the exact thermal growth rate.
+
+        The orbits to 1e-6 relative (``tol``): ten times finer than the Gauss-Newton stop below
+        (1e-5 in the logs) and far below the percent-level measurement errors."""
         h0, s_sat, qq = (math.exp(v) for v in x)
         out = []
         cycles.clear()
         for o, w, sc in zip(obs, W, scale):
-            lc = limit_cycle(system, w, mechanism, h0 * sc, SaturationLaw(law, s_sat), q=qq, hotspots=names, tol=1e-8)
+            lc = limit_cycle(system, w, mechanism, h0 * sc, SaturationLaw(law, s_sat), q=qq, hotspots=names, tol=1e-6)
             if not lc.exists:
                 raise _NoCycle(f"{o.speed_rpm:g} rpm: {lc.message}")
             cycles.append(lc)
