@@ -367,13 +367,23 @@ SURVEY_EVENTS = [(30, "brushes_in"), (150, "brushes_out"), (315, "brushes_in"), 
                  (545, "brushes_in"), (580, "brushes_out")]
 
 
-def _timed(cmd, repeat):
-    """Best-of-``repeat`` wall and the CPU (user + system) of that run of a child process, s."""
+def _timed(cmd, repeat, pycache=None):
+    """Best-of-``repeat`` wall and the CPU (user + system) of that run of a child process, s.
+
+    ``pycache``: a directory for Python's bytecode cache (PYTHONPYCACHEPREFIX, written): the
+    project's modules are then compiled once, in a first run not counted, as an installed
+    package runs; None keeps the caller's setting (with PYTHONDONTWRITEBYTECODE=1 and no
+    __pycache__ in the source tree every run compiles them from source).
+    """
     import resource
     import subprocess
 
     best = None
     env = dict(os.environ, CI="true", OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
+    if pycache is not None:
+        env.pop("PYTHONDONTWRITEBYTECODE", None)
+        env["PYTHONPYCACHEPREFIX"] = str(pycache)
+        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
     for _ in range(repeat):
         r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
         t0 = time.perf_counter()
@@ -422,6 +432,8 @@ def speed(repeat=3):
     system = model.load_machine("tg450")
     for name, path in recs:
         wall, cpu = _timed(exe + ["diagnose", str(path), "--machine", "tg450", "--json"], repeat)
+        wall_c, cpu_c = _timed(exe + ["diagnose", str(path), "--machine", "tg450", "--json"], repeat,
+                               pycache=tmp / "pycache")
         t0 = time.perf_counter()
         rec = read_any(path)
         t1 = time.perf_counter()
@@ -432,6 +444,7 @@ def speed(repeat=3):
         d = diagnose(system, obs)
         t4 = time.perf_counter()
         rows.append({"recording": name, "wall_s": wall, "cpu_s": cpu, "ratio_to_startup": wall / base[0],
+                     "wall_bytecode_cached_s": wall_c, "cpu_bytecode_cached_s": cpu_c,
                      "read_s": t1 - t0, "observe_s": t2 - t1, "diagnose_s": t3 - t2, "diagnose_summary_s": t4 - t3,
                      "answer": None if d.answer is None else f"{d.answer[0]} / {d.answer[1]}"})
     return {"startup_wall_s": base[0], "startup_cpu_s": base[1], "imports_wall_s": imports[0], "imports_cpu_s": imports[1],
@@ -450,6 +463,10 @@ def _print_speed(sp):
         print(f"| {r['recording']} | {r['wall_s']:.2f} | {r['cpu_s']:.2f} | {r['ratio_to_startup']:.2f} | "
               f"{r['read_s']:.2f} | {r['observe_s']:.2f} | {r['diagnose_s']:.2f} | {r['diagnose_summary_s']:.2f} | "
               f"{r['answer']} |")
+    env = "PYTHONDONTWRITEBYTECODE=1" if os.environ.get("PYTHONDONTWRITEBYTECODE") else "this environment"
+    for r in sp["rows"]:
+        print(f"  {r['recording']}: {r['wall_bytecode_cached_s']:.2f} s wall, {r['cpu_bytecode_cached_s']:.2f} s CPU "
+              f"with Python's bytecode cache (as an installed package runs; the table: {env})")
 
 
 def main(argv=None):
@@ -463,6 +480,12 @@ def main(argv=None):
     ap.add_argument("--repeat", type=int, default=3, help="timing runs per recording (best is reported)")
     a = ap.parse_args(argv)
     sp = None if a.no_speed else speed(a.repeat)
+    if a.cases <= 0:  # the timing alone
+        if sp is not None and not a.json:
+            _print_speed(sp)
+        elif a.json:
+            print(json.dumps({"speed": sp}))
+        return 0
     rows, elapsed = run(a.cases, a.seed, verbose=a.verbose and not a.json)
     m = metrics(rows)
     m["seconds"] = elapsed
