@@ -195,7 +195,7 @@ def _saturation_within(ts, Zs, fit, *, n_sigma=5.0):
             dz = np.where(ok, Zf - z_mean, 0.0)
             den = np.sum(np.abs(dg) ** 2, axis=0)
             b = np.sum(np.conj(dg) * dz, axis=0) / np.where(den > 0, den, np.inf)
-            r = ((dz - b * dg) / sig).T.ravel()[keep].reshape(-1)
+            r = ((dz - b * dg) / sig).T.ravel()[keep]
         # real and imaginary parts per probe, as the residual vector of one probe after another
         counts = ok.sum(0)
         parts = np.split(r, np.cumsum(counts)[:-1])
