@@ -38,11 +38,13 @@ from .rotor import (
 MERGE_TOL = 1e-9
 """Nodes (and positions) closer than this (m) are the same node."""
 
-MIN_ELEMENT_ASPECT = 1e-3
-"""Shortest shaft element as a fraction of its outer diameter. A shorter Timoshenko element
-has a shear stiffness kGA/L so far above the rest of the model that the matrices lose all
-digits (a 1 nm element on a 0.5 m shaft: stiffness ratio about 1e19); shipped machines have
-0.026 or more."""
+MIN_ELEMENT_ASPECT = 1e-5
+"""Shortest shaft element as a fraction of its outer diameter. A Timoshenko element much
+shorter than its diameter has a shear stiffness kGA/L far above the rest of the model, and
+the matrices lose about log10(L_typical / L) digits: a 1 nm element on a 0.5 m shaft
+leaves none, 1e-5 x the diameter still leaves about 10. Points rounded to 0.01 mm on a
+drawing (2e-4 x a 0.127 m shaft) pass; shipped machines have 0.026 or more."""
+
 
 DEFAULT_MAX_ELEMENT_LENGTH = 0.1
 """Default ``[mesh] max_element_length`` (m)."""

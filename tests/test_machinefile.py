@@ -310,11 +310,11 @@ ERRORS = {
     ),
     "nanometre section": (
         BASE.replace("[[shaft]]\nlength = 0.5", "[[shaft]]\nlength = 1e-9\nod = 0.05\nmaterial = \"steel\"\n\n[[shaft]]\nlength = 0.5"),
-        ["shaft element from z=1 to 1 m is 1e-09 m long", "shorter than 0.001 x its outer diameter 0.05 m"],
+        ["shaft element from z=1 to 1 m is 1e-09 m long", "shorter than 1e-05 x its outer diameter 0.05 m"],
     ),
     "bearing next to a section end": (
-        BASE.replace("z = 1.5", "z = 1.49999"),
-        ["shaft element from z=1.49999 to 1.5 m is 1e-05 m long", "bearing, disk, probe or hot spot"],
+        BASE.replace("z = 1.5", "z = 1.4999999"),
+        ["shaft element from z=1.5 to 1.5 m is 1e-07 m long", "bearing, disk, probe or hot spot"],
     ),
     "z0 on later section": (BASE.replace("length = 0.5", "length = 0.5\nz0 = 1.0"), ["z0 is allowed only on the first"]),
     "not valid TOML": (BASE + "\n[[bearing]\n", ["not valid TOML"]),
