@@ -253,3 +253,168 @@ def test_state_machine_no_rotation_alarm_while_the_speed_moves():
     assert [k for k, _ in out] == ["cleared"] and "speed" in out[0][1]
     sm2 = StateMachine.from_dict(_Cfg(), _json(sm.to_dict()))
     assert sm2.to_dict() == sm.to_dict()
+
+
+# --------------------------------------------------------------------------- the tracker's own stages (gate, filter, regime)
+
+from pathlib import Path  # noqa: E402
+
+from monitor.io.records import Sample  # noqa: E402
+from monitor.tracking.config import TrackerConfig, TrackerError  # noqa: E402
+from monitor.tracking.filtering import Filter  # noqa: E402
+from monitor.tracking.gate import Gate  # noqa: E402
+from monitor.tracking.regime import Regime  # noqa: E402
+from monitor.tracking.tracker import SpiralTracker  # noqa: E402
+
+
+def _steady_tracker(n=2, t_end=2000.0, dt=10.0, seed=11, **cfg):
+    rng = np.random.default_rng(seed)
+    tr = SpiralTracker(TrackerConfig(**cfg))
+    c = [30 + 10j, -20 + 5j, 12 - 7j][:n]
+    for t in np.arange(0.0, t_end, dt):
+        for j in range(n):
+            tr.update(Sample.from_phasor(float(t), f"P{j}", c[j] + _cn(rng, 1, 0.3)[0], 3600.0))
+    return tr, c, rng
+
+
+def test_gate_holds_an_outlier_back_and_a_one_probe_step_restarts_that_probe_only():
+    tr, c, rng = _steady_tracker()
+    g = tr.gate
+    t = float(tr._t_last) + 10.0
+    assert isinstance(g, Gate) and g.d2(0, t, c[0]) < g.thr  # the prediction is the steady vector
+    assert not g.check(0, t, c[0] + 20.0, c[0] + 20.0, 3600.0)  # an outlier: held back, counted
+    assert len(g.pending[0]) == 1 and tr.counters["outliers"] == 1
+    assert g.check(0, t, c[0], c[0], 3600.0) and not g.pending[0] and g.last_good[0] == t
+    # P0 steps by 15 um (50 sigma) and stays there, P1 goes on: a step of P0 alone
+    kinds = []
+    for k in range(1, 12):
+        tk = t + 10.0 * k
+        tr.update(Sample.from_phasor(tk, "P0", c[0] + 15.0 + _cn(rng, 1, 0.3)[0], 3600.0))
+        tr.update(Sample.from_phasor(tk, "P1", c[1] + _cn(rng, 1, 0.3)[0], 3600.0))
+        kinds += [(a.kind, a.probes) for a in tr.pop_alarms()]
+    assert ("step", ("P0",)) in kinds and tr.counters["steps"] == 1
+    assert abs(tr.filter.pos(0) - (c[0] + 15.0)) < 1.0 and abs(tr.filter.pos(1) - c[1]) < 1.0
+
+
+def test_gate_round_trip():
+    tr, c, _ = _steady_tracker()
+    t = float(tr._t_last) + 10.0
+    tr.gate.check(1, t, c[1] - 30j, c[1] - 30j, 3600.0)
+    d = _json(tr.gate.to_dict())
+    g2 = Gate.from_dict(tr, d)
+    assert g2.to_dict() == tr.gate.to_dict() and g2.pending[1][0][1] == c[1] - 30j
+    g2.refresh()
+    assert g2.d2(0, t, c[0] + 1.0) == tr.gate.d2(0, t, c[0] + 1.0)
+
+
+def test_filter_predicts_across_a_dropout_and_restarts_only_after_the_longest_period():
+    tr, c, rng = _steady_tracker()
+    f = tr.filter
+    rows = len(tr._win)
+    t = float(tr._t_last)
+    tr.update(Sample.from_phasor(t + 3000.0, "P0", c[0], 3600.0))  # 3000 s without data: a dropout
+    assert f.gap == [t, 3000.0] and f.ekf is not None and len(tr._win) >= rows - 1
+    assert tr.regime.reg["gaps"][-1] == [t, t + 3000.0]
+    assert [a.kind for a in tr.pop_alarms()] == ["gap"]
+    t2 = t + 3000.0 + tr.config.max_period_s + 1.0  # longer than the longest period: a restart
+    tr.update(Sample.from_phasor(t2, "P0", c[0], 3600.0))
+    assert f.ekf is None and len(tr._win) == 0 and not any(f.in_ekf)
+    alarm = tr.pop_alarms()[-1]
+    assert alarm.kind == "gap" and "tracking restarts" in alarm.reason
+
+
+def test_filter_round_trip_is_exact():
+    tr, c, _ = _steady_tracker(n=3)
+    d = _json(tr.filter.to_dict())
+    f2 = Filter.from_dict(tr, d)
+    assert f2.to_dict() == tr.filter.to_dict()
+    assert np.array_equal(f2.ekf.x, tr.filter.ekf.x) and np.array_equal(f2.ekf.P, tr.filter.ekf.P)
+    assert f2.gap_threshold() == tr.filter.gap_threshold()
+
+
+def test_regime_schedule_is_geometric_and_a_new_regime_drops_the_older_rows():
+    tr, c, rng = _steady_tracker(t_end=300.0)
+    r = tr.regime
+    assert isinstance(r, Regime)
+    refits, t = [], float(tr._t_last)
+    for k in range(1, 400):  # count the bins at which the schedule refits a steady vector
+        n0 = tr.counters["refits"]
+        for j in range(2):
+            tr.update(Sample.from_phasor(t + 10.0 * k, f"P{j}", c[j] + _cn(rng, 1, 0.3)[0], 3600.0))
+        if tr.counters["refits"] > n0:
+            refits.append(r.regime_bins())
+    cap = max(16, int(0.1 * r.window_s() / tr._bin_s))  # at least every tenth of the window
+    assert len(refits) >= 8
+    # after the first looks (departures of the young regime), each refit when the bins grew by 1.25
+    assert all(b == min(math.ceil(1.25 * a), a + cap) for a, b in zip(refits[1:], refits[2:])), refits
+    t_new = tr._win.t[-10]
+    r.new_regime_at(t_new, reason="test")
+    assert tr._win.t[0] == t_new and r.reg["t_start"] == t_new and tr._det.rows == 0 and tr.filter.frozen
+
+
+def test_regime_round_trip():
+    tr, c, _ = _steady_tracker()
+    d = _json(tr.regime.to_dict())
+    r2 = Regime.from_dict(tr, d)
+    assert r2.to_dict() == tr.regime.to_dict() and r2.refit_due() == tr.regime.refit_due()
+
+
+def test_checkpoint_is_the_composition_of_the_stage_dicts():
+    tr, c, _ = _steady_tracker()
+    d = _json(tr.to_dict())
+    assert d["schema"] == "spiralwatch.tracker/4"
+    assert d["stages"]["gate"] == _json(tr.gate.to_dict()) and d["stages"]["filter"] == _json(tr.filter.to_dict())
+    assert d["stages"]["regime"] == _json(tr.regime.to_dict()) and d["stages"]["noise"] == _json(tr._ne.to_dict())
+    with pytest.raises(TrackerError, match="version"):
+        SpiralTracker.from_dict({"schema": "spiralwatch.tracker/2", "version": 1})
+
+
+def _v3_samples():
+    """The samples of tests/data/tracker_v3_checkpoint.json (README there)."""
+    rng = np.random.default_rng(12)
+    out = []
+    for t in np.arange(0.0, 4800.0, 10.0):
+        for j, (c, b) in enumerate(((30 + 10j, 6 - 2j), (-20 + 5j, -3 + 4j))):
+            z = c + b * (np.exp((0.0003 + 2j * math.pi / 1200) * max(t - 600.0, 0.0)) - 1)
+            z += 0.3 / math.sqrt(2) * complex(*rng.standard_normal(2))
+            out.append(Sample.from_phasor(float(t), f"P{j}", complex(z), 3600.0))
+    return out
+
+
+def _same(a, b, path=""):
+    if isinstance(a, dict):
+        assert set(a) == set(b), path
+        for k in a:
+            _same(a[k], b[k], f"{path}.{k}")
+    elif isinstance(a, list):
+        assert len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b)):
+            _same(x, y, f"{path}[{i}]")
+    elif isinstance(a, float) and isinstance(b, (int, float)):
+        assert a == b or (math.isnan(a) and math.isnan(b)) or abs(a - b) <= 1e-12 * max(1.0, abs(a)), (path, a, b)
+    else:
+        assert a == b, (path, a, b)
+
+
+@pytest.mark.parametrize("version", [3, 2])
+def test_checkpoints_of_schema_2_read_and_give_the_outputs_of_the_tracker_that_wrote_them(version):
+    ref = json.loads((Path(__file__).parent / "data" / "tracker_v3_checkpoint.json").read_text())
+    ck = json.loads(json.dumps(ref["checkpoint"]))
+    assert ck["schema"] == "spiralwatch.tracker/2" and ck["version"] == 3
+    if version == 2:  # version 2 had no speed term and no limit-cycle stage (both empty here)
+        ck["version"] = 2
+        del ck["speed_term"], ck["limit_cycle"]
+    tr = SpiralTracker.from_dict(ck)
+    n0 = len(tr.alarms)
+    est, last = [], None
+    for s in _v3_samples()[ref["split"]:]:
+        e = tr.update(s)
+        if e is not last and e is not None:
+            est.append(json.loads(json.dumps(e.to_dict())))
+            last = e
+    _same(est[:: ref["every"]] + [est[-1]], ref["estimates"])
+    _same([json.loads(json.dumps(a.to_dict())) for a in tr.alarms[n0:]], ref["alarms"])
+    assert [a["kind"] for a in ref["alarms"]] == ["suspected", "confirmed"]
+    assert tr.counters == ref["counters"]
+    back = SpiralTracker.from_dict(json.loads(json.dumps(tr.to_dict())))
+    assert back.to_dict() == tr.to_dict() and tr.to_dict()["schema"] == "spiralwatch.tracker/4"

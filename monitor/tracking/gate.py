@@ -6,6 +6,13 @@ gate). The innovation covariance holds H P H^T, the noise and the slow misfit of
 refit. A run of ``step_run`` outliers that a straight line explains is a step (the run
 sits at a new level) or a departure (the run moves: the vector left the model), see
 docs/tracker.md. Every gate decision also feeds the data-quality stage.
+
+:class:`Gate` owns the held-back samples per probe, the step under way, the last time
+each probe passed, a departure that a run forced, and the cached predictions (derived
+from the filter, not checkpointed). It reads the filter (:class:`~monitor.tracking.
+filtering.Filter`) and the regime (its slow misfit); its outputs are the decision of
+:meth:`Gate.check` and, for a run, a departure (:attr:`Gate.forced_departure`, read by
+the regime stage at the next bin), a probe re-initialised or a fresh regime.
 """
 
 from __future__ import annotations
@@ -18,33 +25,60 @@ from scipy.special import gammaincc
 from .ekf import _H, _hx, _phi1
 
 
-class GateMixin:
-    """Gate and step logic of :class:`~monitor.tracking.tracker.SpiralTracker`."""
+class Gate:
+    """Gate and step logic of one segment (see the module docstring).
 
-    def _pos(self, j):
-        x = self._ekf.x
-        return complex(x[4 * j], x[4 * j + 1])
+    ``tr`` is the tracker that composes the stages: the gate reads its filter, regime,
+    noise and configuration, and raises alarms through it.
+    """
 
-    def _update_gates(self):
+    def __init__(self, tr, n: int):
+        self.tr = tr
+        self.thr = tr.config.gate  # chi2 (2 dof) threshold
+        self.pending = [[] for _ in range(n)]  # gated samples (t, z, speed) per probe
+        self.pending_step = None  # {"t": t_first, "stepped": [...], "clean": [...]}
+        self.last_good = [None] * n  # last sample that passed the gate, per probe
+        self.forced_departure = None  # a run of outliers that is a continuous departure (time)
+        self.cache = [None] * n  # per probe (p, v, lambda, S entries, P_vv): the prediction
+
+    def add_probe(self):
+        self.pending.append([])
+        self.last_good.append(None)
+        self.cache.append(None)
+
+    def clear(self):
+        """A restart of the filter (a dropout longer than the longest period)."""
+        self.pending = [[] for _ in self.pending]
+        self.pending_step = None
+        self.forced_departure = None
+
+    # ------------------------------------------------------------------ the gate
+
+    def refresh(self):
         """Cache, per probe in the filter, the prediction and the inverse innovation covariance."""
-        x, P = self._ekf.x, self._ekf.P
+        tr = self.tr
+        flt = tr.filter
+        x, P = flt.ekf.x, flt.ekf.P
         lam = complex(x[-2], x[-1])
-        for j in range(len(self._probes)):
-            if not self._in_ekf[j]:
+        reg = tr.regime.reg
+        mis_all = reg["misfit_um2"] if reg is not None else ()
+        in_ekf = flt.in_ekf
+        for j in range(len(in_ekf)):
+            if not in_ekf[j]:
                 continue
             k = 4 * j
-            mis = self._reg["misfit_um2"][j] if self._reg is not None and j < len(self._reg["misfit_um2"]) else 0.0
-            s2 = (self._sigma2(j) + mis) / 2  # noise, and the slow misfit of the model (last refit)
+            mis = mis_all[j] if j < len(mis_all) else 0.0
+            s2 = (tr._sigma2(j) + mis) / 2  # noise, and the slow misfit of the model (last refit)
             a, b, d = P[k, k] + s2, P[k, k + 1], P[k + 1, k + 1] + s2
-            self._gate_cache[j] = (complex(x[k], x[k + 1]), complex(x[k + 2], x[k + 3]), lam, a, b, d,
-                                   0.5 * (P[k + 2, k + 2] + P[k + 3, k + 3]))
+            self.cache[j] = (complex(x[k], x[k + 1]), complex(x[k + 2], x[k + 3]), lam, a, b, d,
+                             0.5 * (P[k + 2, k + 2] + P[k + 3, k + 3]))
 
-    def _gate_d2(self, j, t, z):
+    def d2(self, j, t, z):
         """Mahalanobis distance^2 (2 dof) of a sample from the prediction of its probe."""
-        p, v, lam, a, b, d, pvv = self._gate_cache[j]
-        tau = t - self._t_x
-        if tau > 8 * self._bin_s:
-            return self._gate_d2_full(j, tau, z)
+        p, v, lam, a, b, d, pvv = self.cache[j]
+        tau = t - self.tr.filter.t_x
+        if tau > 8 * self.tr._bin_s:
+            return self._d2_full(j, tau, z)
         if tau:
             p = p + _phi1(lam, tau) * v
             g = pvv * tau * tau  # growth of the position variance with the velocity's
@@ -52,63 +86,86 @@ class GateMixin:
         yr, yi = z.real - p.real, z.imag - p.imag
         return (d * yr * yr - 2 * b * yr * yi + a * yi * yi) / (a * d - b * b)
 
-    def _gate_d2_full(self, j, tau, z):
+    def _d2_full(self, j, tau, z):
         """d2 with the covariance propagated over a long gap (J P J^T)."""
-        x, P = self._ekf.x, self._ekf.P
+        tr = self.tr
+        x, P = tr.filter.ekf.x, tr.filter.ekf.P
         H = _H(x, [j], [tau])
-        mis = self._reg["misfit_um2"][j] if j < len(self._reg["misfit_um2"]) else 0.0
-        S = H @ P @ H.T + np.eye(2) * ((self._sigma2(j) + mis) / 2)
+        mis_all = tr.regime.reg["misfit_um2"]
+        mis = mis_all[j] if j < len(mis_all) else 0.0
+        S = H @ P @ H.T + np.eye(2) * ((tr._sigma2(j) + mis) / 2)
         y = z - complex(*_hx(x, [j], [tau]))
         yv = np.array([y.real, y.imag])
         return float(yv @ np.linalg.solve(S, yv))
 
+    def check(self, j, t, z, zc, spd):
+        """Gate sample z of probe j at t (zc: z less the speed term, as the filter sees it).
+        True when it is data (the caller bins it), False when it is held back."""
+        bad = self.d2(j, t, zc) > self.thr
+        self._quality(j, t, bad)
+        if bad:
+            self._outlier(j, t, z, spd)
+            return False
+        self.last_good[j] = t
+        if self.pending[j]:
+            self.pending[j] = []
+        if self.pending_step is not None:
+            self._pending_step_seen(j, t)
+        return True
+
     def _quality(self, j, t, rejected):
         """Feed the data-quality stage; a probe whose samples are mostly rejected is reported."""
-        what = self._pq.record(j, rejected)
+        tr = self.tr
+        what = tr._pq.record(j, rejected)
         if what == "bad":
-            name = self._probes[j]
-            self._alarm(t, "data", (name,), f"probe {name}: {100 * self._pq.frac[j]:.0f} % of its recent samples "
-                                            f"rejected by the gate (noise {math.sqrt(self._sigma2(j)):.2f} um): bad "
-                                            "samples, or the tracker has lost this probe")
+            name = tr._probes[j]
+            tr._alarm(t, "data", (name,), f"probe {name}: {100 * tr._pq.frac[j]:.0f} % of its recent samples "
+                                          f"rejected by the gate (noise {math.sqrt(tr._sigma2(j)):.2f} um): bad "
+                                          "samples, or the tracker has lost this probe")
         elif what == "good":
-            self._touch()
+            tr._touch()
+
+    # ------------------------------------------------------------------ runs of outliers
 
     def _outlier(self, j, t, z, spd=None):
-        self._outl[j] += 1
-        self._counts["outliers"] += 1
-        self._seg_counts["outliers"] += 1
-        pend = self._pending[j]
+        tr = self.tr
+        tr._outl[j] += 1
+        tr._counts["outliers"] += 1
+        tr._seg_counts["outliers"] += 1
+        pend = self.pending[j]
         pend.append((t, z, spd))
-        run = self.config.step_run
+        run = tr.config.step_run
         if len(pend) < run:
             return
-        if self._reg is not None and self._reg["moving"] and all(
-                len(self._pending[k]) >= run or self._last_good[k] is None or self._last_good[k] <= pend[0][0]
-                for k in self._active_probes(t)):
+        reg = tr.regime.reg
+        if reg is not None and reg["moving"] and all(
+                len(self.pending[k]) >= run or self.last_good[k] is None or self.last_good[k] <= pend[0][0]
+                for k in self.active_probes(t)):
             # the vector moves and the model has lost it (a young fit, a changed spiral): the run
             # is data, and the regime is refitted with it (a jump becomes a new regime there)
             self._depart_with_pending(pend[0][0])
             return
         # consistent run: a straight line through the run explains it within the gate
         ts = np.array([p[0] for p in pend])
-        spd = self._spd if self._spd.active else None  # the run less the speed term, as the gate saw it
-        zs = np.array([p[1] - (spd.correction(j, p[2]) if spd is not None and p[2] is not None else 0j) for p in pend])
+        st = tr.regime.spd
+        st = st if st.active else None  # the run less the speed term, as the gate saw it
+        zs = np.array([p[1] - (st.correction(j, p[2]) if st is not None and p[2] is not None else 0j) for p in pend])
         tm = ts.mean()
         A = np.column_stack([np.ones_like(ts), ts - tm])
         coef = np.linalg.lstsq(A, zs, rcond=None)[0]
         r = zs - A @ coef
-        s2 = self._sigma2(j)
-        if np.max(np.abs(r) ** 2) * 2 / s2 > self._gate:
+        s2 = tr._sigma2(j)
+        if np.max(np.abs(r) ** 2) * 2 / s2 > self.thr:
             pend.pop(0)  # not a step: the oldest was a plain outlier
             return
         # a departure (the run itself moves: the vector left continuously) or a step (the run
         # sits at a new level, its spread is noise)?
         q = float(np.sum(np.abs(zs - zs.mean()) ** 2)) / s2
-        moves = gammaincc(ts.size - 1, q) < self.config.motion_probability
+        moves = gammaincc(ts.size - 1, q) < tr.config.motion_probability
         # the jump: the run's mean against the prediction there, in units of the gate radius
-        p, v, lam = self._gate_cache[j][:3]
-        jump = abs(zs.mean() - (p + _phi1(lam, tm - self._t_x) * v)) / math.sqrt(self._gate * s2 / 2)
-        if moves or jump < 3.0 or self._forced_departure is not None:
+        p, v, lam = self.cache[j][:3]
+        jump = abs(zs.mean() - (p + _phi1(lam, tm - tr.filter.t_x) * v)) / math.sqrt(self.thr * s2 / 2)
+        if moves or jump < 3.0 or self.forced_departure is not None:
             # the vector left the model continuously, or by too little to call it a step: the
             # run is data; the refit decides (a small step is a fast exponential approach)
             self._depart_with_pending(ts[0])
@@ -120,92 +177,120 @@ class GateMixin:
     def _depart_with_pending(self, t_first):
         """The vector left the model continuously: every probe's run of gated samples is data
         (a step under way is part of the same departure), and the next bin handles the departure."""
-        self._forced_departure = t_first if self._forced_departure is None else min(self._forced_departure, t_first)
-        self._pending_step = None
-        for k in range(len(self._pending)):
-            if self._pending[k]:
+        self.forced_departure = t_first if self.forced_departure is None else min(self.forced_departure, t_first)
+        self.pending_step = None
+        for k in range(len(self.pending)):
+            if self.pending[k]:
                 self._pending_to_bin(k)
 
-    def _active_probes(self, t):
+    def active_probes(self, t):
         """Probes seen within the last 4 bins or 4 of their own sample intervals."""
-        win = 8 * self._bin_s
-        return [k for k in range(len(self._probes)) if self._in_ekf[k] and self._last_seen[k] is not None
-                and t - self._last_seen[k] <= win]
+        tr = self.tr
+        win = 8 * tr._bin_s
+        in_ekf, seen = tr.filter.in_ekf, tr.filter.last_seen
+        return [k for k in range(len(tr._probes)) if in_ekf[k] and seen[k] is not None and t - seen[k] <= win]
 
     def _step_candidate(self, j):
-        t_first = self._pending[j][0][0]
-        ps = self._pending_step
+        t_first = self.pending[j][0][0]
+        ps = self.pending_step
         if ps is None:
-            ps = self._pending_step = {"t": t_first, "stepped": [], "clean": []}
+            ps = self.pending_step = {"t": t_first, "stepped": [], "clean": []}
         if j not in ps["stepped"]:
             ps["stepped"].append(j)
         ps["t"] = min(ps["t"], t_first)
         self._resolve_step()
 
     def _pending_step_seen(self, j, t):
-        ps = self._pending_step
+        ps = self.pending_step
         if j not in ps["stepped"] and j not in ps["clean"] and t > ps["t"]:
             ps["clean"].append(j)
             self._resolve_step()
 
     def _resolve_step(self):
-        ps = self._pending_step
-        t = self._t_last
-        active = self._active_probes(t)
+        tr = self.tr
+        ps = self.pending_step
+        t = tr._t_last
+        active = self.active_probes(t)
         undecided = [k for k in active if k not in ps["stepped"] and k not in ps["clean"]]
-        if undecided and t - ps["t"] < 8 * self._bin_s:
+        if undecided and t - ps["t"] < 8 * tr._bin_s:
             return
-        self._pending_step = None
+        self.pending_step = None
         stepped = ps["stepped"]
-        names = tuple(self._probes[k] for k in stepped)
-        self._counts["steps"] += 1
+        names = tuple(tr._probes[k] for k in stepped)
+        tr._counts["steps"] += 1
         if ps["clean"]:
             # a subset of probes stepped: re-initialise their positions, keep the regime
             for k in stepped:
                 self._reinit_probe(k)
-            self._alarm(t, "step", names, f"step on {', '.join(names)} at t={ps['t']:.0f} s: new centre for "
-                                          f"{'this probe' if len(names) == 1 else 'these probes'}")
+            tr._alarm(t, "step", names, f"step on {', '.join(names)} at t={ps['t']:.0f} s: new centre for "
+                                        f"{'this probe' if len(names) == 1 else 'these probes'}")
         else:
             self._regime_step(ps["t"], stepped)
-            self._alarm(t, "step", names, f"step at t={ps['t']:.0f} s on all probes: new regime (vector moved "
-                                          "abruptly, not a rotation)")
+            tr._alarm(t, "step", names, f"step at t={ps['t']:.0f} s on all probes: new regime (vector moved "
+                                        "abruptly, not a rotation)")
 
     def _pending_to_bin(self, k):
         """Move probe k's pending (gated) samples into the open bin as data."""
-        for (t, z, spd) in self._pending[k]:
-            self._binr.add(k, t, z, spd)
-            self._outl[k] -= 1
-            self._counts["outliers"] -= 1
-            self._seg_counts["outliers"] -= 1
-        self._pending[k] = []
+        tr = self.tr
+        for (t, z, spd) in self.pending[k]:
+            tr._binr.add(k, t, z, spd)
+            tr._outl[k] -= 1
+            tr._counts["outliers"] -= 1
+            tr._seg_counts["outliers"] -= 1
+        self.pending[k] = []
 
     def _reinit_probe(self, k):
         """New centre for probe k: drop its past cells, reset its position in the filter."""
-        t_first = self._pending[k][0][0] if self._pending[k] else self._t_last
-        self._win.drop_probe(k)
-        self._det.forget_probe(k)
-        zs = [p[1] for p in self._pending[k]]
-        z0 = sum(zs) / len(zs) if zs else self._pos(k)
-        x, P = self._ekf.x, self._ekf.P
+        tr = self.tr
+        t_first = self.pending[k][0][0] if self.pending[k] else tr._t_last
+        tr._win.drop_probe(k)
+        tr._det.forget_probe(k)
+        zs = [p[1] for p in self.pending[k]]
+        z0 = sum(zs) / len(zs) if zs else tr.filter.pos(k)
+        x, P = tr.filter.ekf.x, tr.filter.ekf.P
         i = 4 * k
         P[i : i + 2, :] = 0.0
         P[:, i : i + 2] = 0.0
         P[i, i] = P[i + 1, i + 1] = 1e4
         x[i], x[i + 1] = z0.real, z0.imag
         self._pending_to_bin(k)
-        self._update_gates()
-        self._reg["rows_at_refit"] = 0  # refit at the next bin
-        self._reg["hints"].append(t_first)
+        self.refresh()
+        reg = tr.regime.reg
+        reg["rows_at_refit"] = 0  # refit at the next bin
+        reg["hints"].append(t_first)
 
     def _regime_step(self, t_first, stepped):
         """All probes stepped at t_first: a fresh regime starts there; the gated samples are its data."""
-        self._new_regime_at(t_first, reason="step")
+        tr = self.tr
+        tr.regime.new_regime_at(t_first, reason="step")
+        x = tr.filter.ekf.x
         for k in stepped:
-            zs = [p[1] for p in self._pending[k]]
+            zs = [p[1] for p in self.pending[k]]
             if zs:
                 z0 = sum(zs) / len(zs)
                 i = 4 * k
-                self._ekf.x[i], self._ekf.x[i + 1] = z0.real, z0.imag
-                self._ekf.x[i + 2] = self._ekf.x[i + 3] = 0.0
+                x[i], x[i + 1] = z0.real, z0.imag
+                x[i + 2] = x[i + 3] = 0.0
             self._pending_to_bin(k)
-        self._update_gates()
+        self.refresh()
+
+    # ------------------------------------------------------------------ checkpoint
+
+    def to_dict(self) -> dict:
+        return {"pending": [[[t, z.real, z.imag, w] for (t, z, w) in p] for p in self.pending],
+                "pending_step": None if self.pending_step is None else
+                {"t": self.pending_step["t"], "stepped": list(self.pending_step["stepped"]),
+                 "clean": list(self.pending_step["clean"])},
+                "last_good": list(self.last_good), "forced_departure": self.forced_departure}
+
+    @classmethod
+    def from_dict(cls, tr, d: dict) -> "Gate":
+        """Restore (the cached predictions are rebuilt by :meth:`refresh` once the filter is)."""
+        g = cls(tr, len(d["pending"]))
+        g.pending = [[(q[0], complex(q[1], q[2]), q[3] if len(q) > 3 else None) for q in p] for p in d["pending"]]
+        ps = d["pending_step"]
+        g.pending_step = None if ps is None else {"t": ps["t"], "stepped": list(ps["stepped"]),
+                                                  "clean": list(ps["clean"])}
+        g.last_good = list(d["last_good"])
+        g.forced_departure = d["forced_departure"]
+        return g

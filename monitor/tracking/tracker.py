@@ -12,17 +12,20 @@ through the stages (docs/tracker.md says why each exists and what its rules are)
    dropped, a speed change starts a new segment;
 2. noise (:class:`~monitor.tracking.noise.NoiseEstimator`): robust, model-free, from
    every valid sample;
-3. gate and steps (:mod:`monitor.tracking.gate`): chi2 gate against the prediction once
-   the noise is known; runs of outliers are steps or departures; the gate's rejections
-   feed the data-quality stage (:mod:`monitor.tracking.quality`);
+3. gate and steps (:class:`~monitor.tracking.gate.Gate`): chi2 gate against the
+   prediction once the noise is known; runs of outliers are steps or departures; the
+   gate's rejections feed the data-quality stage (:mod:`monitor.tracking.quality`);
 4. binning and the window (:mod:`monitor.tracking.window`);
-5. the EKF (:mod:`monitor.tracking.filtering`, :mod:`monitor.tracking.ekf`), time-aware:
-   a dropout is predicted across, and it restarts the regime only when longer than the
-   longest configured period;
+5. the EKF (:class:`~monitor.tracking.filtering.Filter`, :mod:`monitor.tracking.ekf`),
+   time-aware: a dropout is predicted across, and it restarts the regime only when
+   longer than the longest configured period;
 6. change detection (:class:`~monitor.tracking.detector.ChangeDetector`) and the
-   regimes and refits (:mod:`monitor.tracking.regime`);
+   regimes and refit scheduler (:class:`~monitor.tracking.regime.Regime`);
 7. the state machine and alarms (:class:`~monitor.tracking.states.StateMachine`,
    :mod:`monitor.tracking.assess`).
+
+Each stage is an object of the tracker with its own state and ``to_dict``/``from_dict``;
+the checkpoint is the composition of the stage dicts (:mod:`monitor.tracking.checkpoint`).
 
 >>> import numpy as np
 >>> from monitor.io.records import Sample
@@ -40,16 +43,16 @@ import copy
 import math
 
 from .assess import AssessMixin
+from .checkpoint import SCHEMA, copy_json, upgrade
 from .config import TrackerConfig, TrackerError
 from .detector import ChangeDetector
-from .ekf import ekf_from_dict, ekf_to_dict, transition, transition_jacobian
-from .filtering import FilterMixin
-from .gate import GateMixin
+from .ekf import transition, transition_jacobian
+from .filtering import Filter
+from .gate import Gate
+from .limitcycle import LimitCycle
 from .noise import NoiseEstimator
 from .quality import ProbeQuality
-from .regime import RegimeMixin
-from .limitcycle import LimitCycle
-from .speedterm import SpeedTerm
+from .regime import Regime
 from .results import ALARM_KINDS, Alarm, Forecast, SpiralEstimate, alarm_from_dict, estimate_from_dict
 from .states import CONFIRMED, STATES, STEADY, SUSPECTED, StateMachine
 from .window import Binner, Window
@@ -57,22 +60,10 @@ from .window import Binner, Window
 __all__ = ["Alarm", "Forecast", "SpiralEstimate", "SpiralTracker", "TrackerConfig", "TrackerError", "STATES",
            "ALARM_KINDS", "CONFIRMED", "STEADY", "SUSPECTED", "transition", "transition_jacobian"]
 
-SCHEMA = "spiralwatch.tracker/2"
-STATE_VERSION = 3  # 3: the speed term and the limit-cycle stage (version 2 states read without them)
 _MAX_ALARMS = 10000
 
 
-def _copy(x):
-    """A deep copy of plain JSON values (dict, list, scalars): copy.deepcopy without its
-    memo and dispatch, which cost most of a checkpoint's encoding."""
-    if isinstance(x, dict):
-        return {k: _copy(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_copy(v) for v in x]
-    return x
-
-
-class SpiralTracker(GateMixin, FilterMixin, RegimeMixin, AssessMixin):
+class SpiralTracker(AssessMixin):
     """Streaming spiral tracker for the probes of one machine section.
 
     ``update(sample)`` consumes one :class:`monitor.io.records.Sample` and returns the
@@ -82,6 +73,15 @@ class SpiralTracker(GateMixin, FilterMixin, RegimeMixin, AssessMixin):
     out, a load change) whose time becomes a candidate onset. ``to_dict``/``from_dict``
     checkpoint the whole state exactly (JSON-serialisable, bounded in size), ``clone``
     copies it, ``reset`` forgets everything but the configuration.
+
+    The stages (docs/tracker.md, "The stages"), each with its own state: ``_ne`` noise,
+    ``_pq`` probe quality, ``gate`` (:class:`~monitor.tracking.gate.Gate`), ``_binr`` and
+    ``_win`` the open bin and the window, ``filter``
+    (:class:`~monitor.tracking.filtering.Filter`), ``_det`` the change detector,
+    ``regime`` (:class:`~monitor.tracking.regime.Regime`, the refit scheduler), ``_sm``
+    the state machine, ``_lc`` the limit cycle; the estimate, forecast and alarms are
+    :class:`~monitor.tracking.assess.AssessMixin`'s. The tracker itself holds the probes,
+    the segment, the counters and the alarms.
     """
 
     def __init__(self, config: TrackerConfig | None = None):
@@ -90,7 +90,6 @@ class SpiralTracker(GateMixin, FilterMixin, RegimeMixin, AssessMixin):
             raise TrackerError(f"config must be a TrackerConfig, not {type(self.config).__name__}")
         self._thr_cache = {}
         self._bin_s = self.config.bin  # derived values used in the hot path
-        self._gate = self.config.gate
         self.reset()
 
     # ------------------------------------------------------------------ lifecycle
@@ -111,55 +110,58 @@ class SpiralTracker(GateMixin, FilterMixin, RegimeMixin, AssessMixin):
         self._start_segment_state()
         self._version = 0
         self._est_cache = None
-        self._fit_cache = None  # (fit, T, Z, W, X) of the last moving refit; transient, used within one bin
-        self._gap_thr = None  # (version, the dropout threshold of _gap_threshold), transient
+        self._gap_thr = None  # (version, the dropout threshold of Filter.gap_threshold), transient
 
     def _start_segment_state(self):
         n = len(self._probes)
         self._binr = Binner(self._bin_s)
         self._win = Window(self._bin_s)
-        self._ekf = None
-        self._in_ekf = [False] * n
-        self._t_x = None
-        self._frozen = True
-        self._reg = None
+        self.filter = Filter(self, n)
+        self.regime = Regime(self)
+        self.gate = Gate(self, n)
         self._sm = StateMachine(self.config)
         self._det = ChangeDetector(self.config.change_probability, n)
-        self._pending = [[] for _ in range(n)]  # gated samples (t, z, speed) per probe
-        self._pending_step = None  # {"t": t_first, "stepped": [...], "clean": [...]}
-        self._last_seen = [None] * n
-        self._last_good = [None] * n  # last sample that passed the gate, per probe
-        self._lost = [False] * n  # probe silent while others report (dropped from the filter)
-        self._dt_typ = None  # typical time between bins (EWMA), s
-        self._forced_departure = None  # a run of outliers that is a continuous departure (time)
-        self._gate_cache = [None] * n
-        self._nbins = 0
         self._forecast = None
         self._held = None  # last estimate with a rotation while suspected or confirmed
-        self._gap = None  # last dropout of the segment: [t_from, length]
-        self._flags = {}  # data-quality alarms raised in this segment (key -> True)
         self._seg_counts = {"samples": 0, "outliers": 0, "rejected": 0}
         self._snap = dict(self._seg_counts)  # counts at the last state change (in the estimate)
         self._snap_noise = []
-        self._spd = SpeedTerm()  # the vector's dependence on the speed (last refit), per segment
         self._lc = LimitCycle()  # growth over the last turn of a confirmed spiral, its limit cycle
 
     def _touch(self):
         """The state changed: the next estimate is rebuilt, with the counts as of now."""
         self._version += 1
         self._snap = dict(self._seg_counts)
-        n = self._ekf.n if self._ekf is not None else 0
+        ekf = self.filter.ekf
+        n = ekf.n if ekf is not None else 0
         self._snap_noise = [math.sqrt(self._sigma2(j)) for j in range(n)]  # the estimate's noise, as of now
 
     def _config_dict(self):
         d = self._thr_cache.get("config")  # the configuration is frozen: its dict once
         if d is None:
             d = self._thr_cache["config"] = self.config.to_dict()
-        return _copy(d)
+        return copy_json(d)
 
     def clone(self) -> "SpiralTracker":
         """An independent copy (same state, same future)."""
         return SpiralTracker.from_dict(self.to_dict())
+
+    # ------------------------------------------------------------------ the stages' state, as the assessment reads it
+
+    _ekf = property(lambda self: self.filter.ekf)
+    _frozen = property(lambda self: self.filter.frozen)
+    _t_x = property(lambda self: self.filter.t_x)
+    _in_ekf = property(lambda self: self.filter.in_ekf)
+    _nbins = property(lambda self: self.filter.nbins)
+    _gap = property(lambda self: self.filter.gap)
+    _reg = property(lambda self: self.regime.reg)
+    _spd = property(lambda self: self.regime.spd)
+
+    def _gap_time(self, t_from, t_to):
+        return self.regime.gap_time(t_from, t_to)
+
+    def _last_gap_end(self):
+        return self.regime.last_gap_end()
 
     # ------------------------------------------------------------------ public queries
 
@@ -229,47 +231,41 @@ class SpiralTracker(GateMixin, FilterMixin, RegimeMixin, AssessMixin):
         if self._seg is None or abs(spd - self._seg["speed_rpm"]) > max(cfg.speed_tol_frac * abs(self._seg["speed_rpm"]),
                                                                         cfg.speed_tol_rpm):
             self._new_segment(t, spd, name)
+        flt = self.filter
         t_prev = self._t_last
         self._t_last = t
         ang = math.radians(ph)
         z = complex(0.5 * A * math.cos(ang), -0.5 * A * math.sin(ang))  # z = (A/2) exp(-i phi)
         gt = self._gap_thr
         if gt is None or gt[0] != self._version:
-            gt = self._gap_thr = (self._version, self._gap_threshold())  # changes only with the state
-        if self._ekf is not None and t_prev is not None and t - t_prev > gt[1]:
-            self._dropout(t_prev, t)
+            gt = self._gap_thr = (self._version, flt.gap_threshold())  # changes only with the state
+        if flt.ekf is not None and t_prev is not None and t - t_prev > gt[1]:
+            flt.dropout(t_prev, t)
         # ---- bins
         if self._binr.due(t):
-            self._close_bin()
+            flt.close_bin()
         self._seg_counts["samples"] += 1
         self._counts["samples"] += 1
-        self._last_seen[j] = t
-        if self._lost[j]:
-            self._probe_back(j, t)
+        flt.last_seen[j] = t
+        if flt.lost[j]:
+            flt.probe_back(j, t)
         self._ne.update(j, t, z)  # every valid sample: the noise does not depend on the gate
         # ---- gate (only once the noise is known)
-        if self._in_ekf[j] and self._ne.ready(j):
-            d2 = self._gate_d2(j, t, z - self._spd.correction(j, spd) if self._spd.active else z)
-            bad = d2 > self._gate
-            self._quality(j, t, bad)
-            if bad:
-                self._outlier(j, t, z, spd)
+        if flt.in_ekf[j] and self._ne.ready(j):
+            st = self.regime.spd
+            if not self.gate.check(j, t, z, z - st.correction(j, spd) if st.active else z, spd):
                 return self.estimate
-            self._last_good[j] = t
-            if self._pending[j]:
-                self._pending[j] = []
-            if self._pending_step is not None:
-                self._pending_step_seen(j, t)
         self._binr.add(j, t, z, spd)
         return self.estimate
 
     def predict(self, t) -> SpiralEstimate | None:
         """Advance to time t without data (explicit dropout: predict only)."""
+        flt = self.filter
         if self._binr.open and t >= self._binr.t0:
-            self._close_bin()
-        if self._ekf is not None and t > self._t_x:
-            self._ekf_predict(t)
-            self._update_gates()
+            flt.close_bin()
+        if flt.ekf is not None and t > flt.t_x:
+            flt.predict(t)
+            self.gate.refresh()
             self._touch()
         self._t_last = t if self._t_last is None else max(self._t_last, t)
         return self.estimate
@@ -277,9 +273,10 @@ class SpiralTracker(GateMixin, FilterMixin, RegimeMixin, AssessMixin):
     def event(self, event):
         """A machine event (:class:`monitor.io.records.Event`): its time becomes a candidate
         onset of the current regime (brushes in or out, load, heat ratio, field current)."""
-        if self._reg is not None and event.kind in ("brushes_in", "brushes_out", "load", "heat_ratio", "field_current"):
-            self._reg["hints"] = (self._reg["hints"] + [float(event.t)])[-32:]
-            self._reg["search"] = True
+        reg = self.regime.reg
+        if reg is not None and event.kind in ("brushes_in", "brushes_out", "load", "heat_ratio", "field_current"):
+            reg["hints"] = (reg["hints"] + [float(event.t)])[-32:]
+            reg["search"] = True
 
     # ------------------------------------------------------------------ probes, segments
 
@@ -291,18 +288,14 @@ class SpiralTracker(GateMixin, FilterMixin, RegimeMixin, AssessMixin):
         self._pq.add_probe()
         self._det.add_probe()
         self._outl.append(0)
-        self._in_ekf.append(False)
-        self._pending.append([])
-        self._last_seen.append(None)
-        self._last_good.append(None)
-        self._lost.append(False)
-        self._gate_cache.append(None)
+        self.filter.add_probe()
+        self.gate.add_probe()
         return j
 
     def _new_segment(self, t, speed, probe):
         if self._seg is not None:
             if self._binr.open:
-                self._close_bin()
+                self.filter.close_bin()
             est = self.estimate
             if est is not None:
                 self._segments = (self._segments + [est])[-1000:]
@@ -324,7 +317,8 @@ class SpiralTracker(GateMixin, FilterMixin, RegimeMixin, AssessMixin):
         s2 = cfg.noise_um**2 if cfg.noise_um is not None else self._ne.sigma2(j)
         if s2 is None:
             s2 = 1.0  # no estimate yet: 1 um (no gate and no test runs before the estimate)
-        amp = abs(self._pos(j)) if self._in_ekf[j] else 0.0
+        flt = self.filter
+        amp = abs(flt.pos(j)) if flt.in_ekf[j] else 0.0
         floor = (0.5 * cfg.noise_floor_um_pp) ** 2 + (amp * math.radians(cfg.phase_noise_floor_deg)) ** 2
         return max(s2, floor, 1e-12)
 
@@ -333,7 +327,8 @@ class SpiralTracker(GateMixin, FilterMixin, RegimeMixin, AssessMixin):
         (at least 5 second differences) or the pool, and 16 values are pooled."""
         if self.config.noise_um is not None:
             return True
-        js = [j for j in range(len(self._probes)) if self._in_ekf[j]]
+        in_ekf = self.filter.in_ekf
+        js = [j for j in range(len(self._probes)) if in_ekf[j]]
         return bool(js) and all(self._ne.ready(j) for j in js) and sum(self._ne.count(j) for j in js) >= 16
 
     def _alarm(self, t, kind, probes, reason):
@@ -346,74 +341,59 @@ class SpiralTracker(GateMixin, FilterMixin, RegimeMixin, AssessMixin):
     # ------------------------------------------------------------------ checkpoint
 
     def to_dict(self) -> dict:
-        """The whole state as plain JSON values (exact round trip). Arrays are packed
-        (:mod:`monitor.tracking.packing`); the window is compacted, so the size is bounded
-        (about 50 kB for 8 probes on a steady vector)."""
+        """The whole state as plain JSON values (exact round trip), schema
+        ``spiralwatch.tracker/4``: the tracker's own fields and, under ``stages``, each
+        stage's ``to_dict``. Arrays are packed (:mod:`monitor.tracking.packing`); the
+        window is compacted, so the size is bounded (about 50 kB for 8 probes on a steady
+        vector)."""
         n = len(self._probes)
-        cx = lambda z: [z.real, z.imag]  # noqa: E731
         return {
-            "schema": SCHEMA, "version": STATE_VERSION, "config": self._config_dict(), "probes": list(self._probes),
-            "noise": self._ne.to_dict(), "quality": self._pq.to_dict(), "outliers": list(self._outl),
-            "counts": _copy(self._counts), "t_last": self._t_last, "seg": _copy(self._seg),
-            "bin": self._binr.to_dict(), "window": self._win.to_dict(n),
-            "ekf": None if self._ekf is None else ekf_to_dict(self._ekf), "in_ekf": list(self._in_ekf),
-            "t_x": self._t_x, "frozen": self._frozen, "reg": _copy(self._reg), "sm": self._sm.to_dict(),
-            "det": self._det.to_dict(), "pending": [[[t, *cx(z), w] for (t, z, w) in p] for p in self._pending],
-            "pending_step": _copy(self._pending_step), "last_seen": list(self._last_seen),
-            "last_good": list(self._last_good), "forced_departure": self._forced_departure,
-            "lost": list(self._lost), "dt_typ": self._dt_typ, "nbins": self._nbins,
-            "forecast": _copy(self._forecast), "held": None if self._held is None else self._held.to_dict(),
-            "gap": _copy(self._gap), "flags": dict(self._flags), "seg_counts": dict(self._seg_counts),
-            "snap": dict(self._snap), "snap_noise": list(self._snap_noise), "alarms": [a.to_dict() for a in self._alarms],
-            "segments": [s.to_dict() for s in self._segments], "speed_term": self._spd.to_dict(),
-            "limit_cycle": self._lc.to_dict(),
+            "schema": SCHEMA, "config": self._config_dict(), "probes": list(self._probes),
+            "counts": copy_json(self._counts), "outliers": list(self._outl), "t_last": self._t_last,
+            "seg": copy_json(self._seg), "seg_counts": dict(self._seg_counts),
+            "alarms": [a.to_dict() for a in self._alarms], "segments": [s.to_dict() for s in self._segments],
+            "stages": {
+                "noise": self._ne.to_dict(), "quality": self._pq.to_dict(), "gate": self.gate.to_dict(),
+                "bin": self._binr.to_dict(), "window": self._win.to_dict(n), "filter": self.filter.to_dict(),
+                "detector": self._det.to_dict(), "regime": self.regime.to_dict(), "states": self._sm.to_dict(),
+                "limit_cycle": self._lc.to_dict(),
+                "assess": {"forecast": copy_json(self._forecast),
+                           "held": None if self._held is None else self._held.to_dict(),
+                           "snap": dict(self._snap), "snap_noise": list(self._snap_noise)},
+            },
         }
 
     @classmethod
     def from_dict(cls, d: dict) -> "SpiralTracker":
-        """Restore a tracker saved by :meth:`to_dict`."""
-        if d.get("schema") != SCHEMA:
-            raise TrackerError(f"not a tracker state (schema {d.get('schema')!r}, expected {SCHEMA!r})")
-        if d.get("version") not in (2, STATE_VERSION):
-            raise TrackerError(f"tracker state version {d.get('version')!r} is not 2 or {STATE_VERSION}")
+        """Restore a tracker saved by :meth:`to_dict` (also the flat layouts of schema
+        ``spiralwatch.tracker/2``, versions 2 and 3)."""
+        d = upgrade(d)
+        st = d["stages"]
         tr = cls(TrackerConfig.from_dict(d["config"]))
         tr._probes = list(d["probes"])
         tr._pidx = {p: i for i, p in enumerate(tr._probes)}
-        tr._ne = NoiseEstimator.from_dict(d["noise"])
-        tr._pq = ProbeQuality.from_dict(d["quality"])
-        tr._outl = list(d["outliers"])
         tr._counts = copy.deepcopy(d["counts"])
+        tr._outl = list(d["outliers"])
         tr._t_last = d["t_last"]
         tr._seg = copy.deepcopy(d["seg"])
-        tr._binr = Binner.from_dict(d["bin"])
-        tr._win = Window.from_dict(d["window"])
-        tr._ekf = None if d["ekf"] is None else ekf_from_dict(d["ekf"])
-        tr._in_ekf = list(d["in_ekf"])
-        tr._t_x = d["t_x"]
-        tr._frozen = d["frozen"]
-        tr._reg = copy.deepcopy(d["reg"])
-        tr._sm = StateMachine.from_dict(tr.config, d["sm"])
-        tr._det = ChangeDetector.from_dict(d["det"])
-        tr._pending = [[(q[0], complex(q[1], q[2]), q[3] if len(q) > 3 else None) for q in p] for p in d["pending"]]
-        tr._pending_step = copy.deepcopy(d["pending_step"])
-        tr._last_seen = list(d["last_seen"])
-        tr._last_good = list(d["last_good"])
-        tr._forced_departure = d["forced_departure"]
-        tr._lost = list(d["lost"])
-        tr._dt_typ = d["dt_typ"]
-        tr._gate_cache = [None] * len(tr._probes)
-        tr._nbins = d["nbins"]
-        tr._forecast = copy.deepcopy(d["forecast"])
-        tr._held = estimate_from_dict(d["held"])
-        tr._gap = copy.deepcopy(d["gap"])
-        tr._flags = dict(d["flags"])
         tr._seg_counts = dict(d["seg_counts"])
-        tr._snap = dict(d["snap"])
-        tr._snap_noise = list(d["snap_noise"])
         tr._alarms = [alarm_from_dict(a) for a in d["alarms"]]
         tr._segments = [estimate_from_dict(s) for s in d["segments"]]
-        tr._spd = SpeedTerm.from_dict(d.get("speed_term"))  # absent in version 2
-        tr._lc = LimitCycle.from_dict(d.get("limit_cycle"))
-        if tr._ekf is not None:
-            tr._update_gates()
+        tr._ne = NoiseEstimator.from_dict(st["noise"])
+        tr._pq = ProbeQuality.from_dict(st["quality"])
+        tr.gate = Gate.from_dict(tr, st["gate"])
+        tr._binr = Binner.from_dict(st["bin"])
+        tr._win = Window.from_dict(st["window"])
+        tr.filter = Filter.from_dict(tr, st["filter"])
+        tr._det = ChangeDetector.from_dict(st["detector"])
+        tr.regime = Regime.from_dict(tr, st["regime"])
+        tr._sm = StateMachine.from_dict(tr.config, st["states"])
+        tr._lc = LimitCycle.from_dict(st["limit_cycle"])
+        a = st["assess"]
+        tr._forecast = copy.deepcopy(a["forecast"])
+        tr._held = estimate_from_dict(a["held"])
+        tr._snap = dict(a["snap"])
+        tr._snap_noise = list(a["snap_noise"])
+        if tr.filter.ekf is not None:
+            tr.gate.refresh()
         return tr
