@@ -246,8 +246,17 @@ def fit_window(T, Z, W, *, onset, starts, bounds, n_blocks=16, p_significant=0.0
     -------
     WindowFit
     """
-    pr = _Problem(T, Z, W, onset, X=X)
-    tau = pr.tau
+    return _fit_candidate(T, Z, W, onset=onset, starts=starts, bounds=bounds, n_blocks=n_blocks,
+                          p_significant=p_significant, max_iter=max_iter, X=X).fit()
+
+
+def _fit_candidate(T, Z, W, *, onset, starts, bounds, n_blocks=16, p_significant=0.01, max_iter=25, X=None, base=None):
+    """The Gauss-Newton part of :func:`fit_window`: a :class:`_Candidate` whose ``rss`` and
+    ``lam`` are known, its adequacy (``inflation``) and the whole :class:`WindowFit`
+    (``fit()``) computed when asked (an onset search compares many candidates by their RSS
+    and keeps one). ``base``: a :class:`_Problem` of the same cells (and X) at another
+    onset, to reuse."""
+    pr = _Problem(T, Z, W, onset, X=X) if base is None else base.at_onset(onset)
     best = None
     total_it = 0
     for lam0 in starts:
@@ -255,45 +264,82 @@ def fit_window(T, Z, W, *, onset, starts, bounds, n_blocks=16, p_significant=0.0
         total_it += it
         if best is None or s["rss"] < best[0]["rss"]:
             best = (s, conv)
-    s, converged = best
-    lam, v, f, rss, active = s["lam"], s["v"], s["f"], s["rss"], s["active"]
-    p = s["p"] + pr.zc
-    res = pr.residual(s)
-    n = Z.shape[1]
-    cov, idx_p, idx_v, il, m = _fisher_cov(s, n)
-    # ---- adequacy: cell chi2 and slow (block) chi2
-    n_cells = int((W > 0).sum())
-    n_par = m + (0 if pr.X is None else pr.X.shape[1] * len(idx_p))
-    chi2_red = rss / max(n_cells - n_par, 1)
-    bchi, nterm, rbar, Wb = block_chi2(T, res, W, n_blocks)
-    okb = Wb > 0
-    b_dof = max(nterm - n_par, 1)
-    block_red = bchi / b_dof
-    inflation = 1.0
-    if n_cells > n_par and gammaincc(max(n_cells - n_par, 1), rss) < p_significant:
-        inflation = max(inflation, chi2_red)
-    if gammaincc(b_dof, bchi) < p_significant:
-        inflation = max(inflation, block_red)
-    cov = cov * inflation
-    # slow misfit power (um^2) against the rotating power (um^2)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        sig2 = np.where(okb, 1.0 / np.where(okb, Wb, 1.0), 0.0)  # variance of a block mean, um^2 x (1/n)
-        mis = np.where(okb, np.maximum(np.abs(rbar) ** 2 - sig2, 0.0), 0.0)
-        cnt = np.maximum(okb.sum(0), 1)
-        mis_j = mis.sum(0) / cnt
-        if lam != 0:
-            rot = np.abs(v / lam) ** 2 * np.where(W > 0, np.abs(np.exp(2 * lam.real * tau)), 0.0)
-            rot_j = rot.sum(0) / np.maximum((W > 0).sum(0), 1)
-        else:
-            rot_j = np.full(n, np.inf)
-        ratio = float(mis_j[active].sum() / rot_j[active].sum()) if active.any() else math.inf
-    if not math.isfinite(ratio):
-        ratio = 0.0 if lam == 0 else math.inf
-    return WindowFit(lam=complex(lam), onset=float(onset), t_ref=float(onset), p=p.astype(complex), v=v.astype(complex),
-                     active=active.astype(bool), cov=cov, index={"p": idx_p, "v": idx_v, "lam": il}, rss=rss,
-                     n_cells=n_cells, chi2_red=float(chi2_red), block_chi2_red=float(block_red),
-                     inflation=float(inflation), misfit_ratio=ratio, misfit_um2=mis_j, iterations=total_it, converged=bool(converged),
-                     d_x=pr.nuisance(s))
+    return _Candidate(pr, best[0], best[1], total_it, T, W, onset, n_blocks, p_significant)
+
+
+class _Candidate:
+    """A window fit by its Gauss-Newton solve; the rest of :func:`fit_window` on demand,
+    with exactly its arithmetic."""
+
+    def __init__(self, pr, s, converged, iterations, T, W, onset, n_blocks, p_significant):
+        self.pr, self.s, self.converged, self.iterations = pr, s, converged, iterations
+        self.T, self.W, self.onset = T, W, float(onset)
+        self.n_blocks, self.p_significant = n_blocks, p_significant
+        self.rss, self.lam = s["rss"], complex(s["lam"])
+        self._adq = None
+        self._fit = None
+
+    def _adequacy(self):
+        """Cell chi2 and slow (block) chi2, and the inflation they give."""
+        if self._adq is None:
+            pr, s, W = self.pr, self.s, self.W
+            rss = s["rss"]
+            a, active = s["a"], s["active"]
+            res = pr.residual(s)
+            n_cells = int((W > 0).sum())
+            has = a > 0  # the parameters of _fisher_cov: p_j for a probe with cells, v_j if active, lambda
+            n_p = int(has.sum())
+            m = n_p + int((has & active).sum()) + 1
+            n_par = m + (0 if pr.X is None else pr.X.shape[1] * n_p)
+            chi2_red = rss / max(n_cells - n_par, 1)
+            bchi, nterm, rbar, Wb = block_chi2(self.T, res, W, self.n_blocks)
+            b_dof = max(nterm - n_par, 1)
+            block_red = bchi / b_dof
+            inflation = 1.0
+            if n_cells > n_par and gammaincc(max(n_cells - n_par, 1), rss) < self.p_significant:
+                inflation = max(inflation, chi2_red)
+            if gammaincc(b_dof, bchi) < self.p_significant:
+                inflation = max(inflation, block_red)
+            self._adq = (n_cells, m, chi2_red, rbar, Wb, block_red, inflation)
+        return self._adq
+
+    @property
+    def inflation(self) -> float:
+        return float(self._adequacy()[6])
+
+    def fit(self) -> WindowFit:
+        if self._fit is not None:
+            return self._fit
+        pr, s, W = self.pr, self.s, self.W
+        tau = pr.tau
+        lam, v, rss, active = s["lam"], s["v"], s["rss"], s["active"]
+        p = s["p"] + pr.zc
+        n = W.shape[1]
+        cov, idx_p, idx_v, il, m = _fisher_cov(s, n)
+        n_cells, _, chi2_red, rbar, Wb, block_red, inflation = self._adequacy()
+        okb = Wb > 0
+        cov = cov * inflation
+        # slow misfit power (um^2) against the rotating power (um^2)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            sig2 = np.where(okb, 1.0 / np.where(okb, Wb, 1.0), 0.0)  # variance of a block mean, um^2 x (1/n)
+            mis = np.where(okb, np.maximum(np.abs(rbar) ** 2 - sig2, 0.0), 0.0)
+            cnt = np.maximum(okb.sum(0), 1)
+            mis_j = mis.sum(0) / cnt
+            if lam != 0:
+                rot = np.abs(v / lam) ** 2 * np.where(W > 0, np.abs(np.exp(2 * lam.real * tau)), 0.0)
+                rot_j = rot.sum(0) / np.maximum((W > 0).sum(0), 1)
+            else:
+                rot_j = np.full(n, np.inf)
+            ratio = float(mis_j[active].sum() / rot_j[active].sum()) if active.any() else math.inf
+        if not math.isfinite(ratio):
+            ratio = 0.0 if lam == 0 else math.inf
+        self._fit = WindowFit(lam=complex(lam), onset=self.onset, t_ref=self.onset, p=p.astype(complex),
+                              v=v.astype(complex), active=active.astype(bool), cov=cov,
+                              index={"p": idx_p, "v": idx_v, "lam": il}, rss=rss, n_cells=n_cells,
+                              chi2_red=float(chi2_red), block_chi2_red=float(block_red), inflation=float(inflation),
+                              misfit_ratio=ratio, misfit_um2=mis_j, iterations=self.iterations,
+                              converged=bool(self.converged), d_x=pr.nuisance(s))
+        return self._fit
 
 
 def reframe(T, Z, W, fit: WindowFit, t_ref: float, X=None) -> WindowFit:
@@ -312,9 +358,9 @@ def reframe(T, Z, W, fit: WindowFit, t_ref: float, X=None) -> WindowFit:
                    index={"p": idx_p, "v": idx_v, "lam": il})
 
 
-def screen(grid, T, Z, W, onset, n_best=2, X=None):
+def screen(grid, T, Z, W, onset, n_best=2, X=None, base=None):
     """The ``n_best`` values of ``grid`` with the lowest RSS of the linear solve (no iterations)."""
-    pr = _Problem(T, Z, W, onset, X=X)
+    pr = _Problem(T, Z, W, onset, X=X) if base is None else base.at_onset(onset)
     rss = pr.rss_many(grid)
     return list(np.asarray(grid)[np.argsort(rss)[:n_best]])
 
@@ -327,14 +373,15 @@ def profile_onset(T, Z, W, candidates, *, starts, bounds, grid=None, n_grid_best
     values for its onset.
     """
     cand = np.unique(np.asarray(candidates, float))
+    kw["base"] = _Problem(T, Z, W, float(cand[0]), X=kw.get("X"))  # the cells, set up once
     fits = []
     best = None
     for tc in cand:
         # the first candidate starts from all ``starts``; the others from the best lambda so far
         st = list(starts) if best is None else [best.lam]
         if grid is not None:
-            st += screen(grid, T, Z, W, tc, n_grid_best, X=kw.get("X"))
-        ft = fit_window(T, Z, W, onset=tc, starts=st, bounds=bounds, **kw)
+            st += screen(grid, T, Z, W, tc, n_grid_best, X=kw.get("X"), base=kw["base"])
+        ft = _fit_candidate(T, Z, W, onset=tc, starts=st, bounds=bounds, **kw)
         fits.append(ft)
         if best is None or ft.rss < best.rss:
             best = ft
@@ -344,21 +391,21 @@ def profile_onset(T, Z, W, candidates, *, starts, bounds, grid=None, n_grid_best
         hi = cand[min(i + 1, cand.size - 1)]
         g = (math.sqrt(5) - 1) / 2
         x1, x2 = hi - g * (hi - lo), lo + g * (hi - lo)
-        f1 = fit_window(T, Z, W, onset=x1, starts=[best.lam], bounds=bounds, **kw)
-        f2 = fit_window(T, Z, W, onset=x2, starts=[best.lam], bounds=bounds, **kw)
+        f1 = _fit_candidate(T, Z, W, onset=x1, starts=[best.lam], bounds=bounds, **kw)
+        f2 = _fit_candidate(T, Z, W, onset=x2, starts=[best.lam], bounds=bounds, **kw)
         for _ in range(refine):
             if f1.rss < f2.rss:
                 hi, x2, f2 = x2, x1, f1
                 x1 = hi - g * (hi - lo)
-                f1 = fit_window(T, Z, W, onset=x1, starts=[f2.lam], bounds=bounds, **kw)
+                f1 = _fit_candidate(T, Z, W, onset=x1, starts=[f2.lam], bounds=bounds, **kw)
             else:
                 lo, x1, f1 = x1, x2, f2
                 x2 = lo + g * (hi - lo)
-                f2 = fit_window(T, Z, W, onset=x2, starts=[f1.lam], bounds=bounds, **kw)
+                f2 = _fit_candidate(T, Z, W, onset=x2, starts=[f1.lam], bounds=bounds, **kw)
         for ft in (f1, f2):
             if ft.rss < best.rss:
                 best = ft
-    return best
+    return best.fit()
 
 
 def refine_onset(T, Z, W, onset, h, *, starts, bounds, lo, hi, h_min=0.0, **kw):
@@ -373,12 +420,13 @@ def refine_onset(T, Z, W, onset, h, *, starts, bounds, lo, hi, h_min=0.0, **kw):
     if h < h_min:
         return fit_window(T, Z, W, onset=float(min(max(onset, lo), hi)), starts=starts, bounds=bounds, **kw), 1.5 * h
     pts = {}
+    kw["base"] = _Problem(T, Z, W, float(onset), X=kw.get("X"))  # the cells, set up once
 
     def at(x):
         x = float(min(max(x, lo), hi))
         if x not in pts:
             st = list(starts) if not pts else [min(pts.values(), key=lambda f: f.rss).lam]
-            pts[x] = fit_window(T, Z, W, onset=x, starts=st, bounds=bounds, **kw)
+            pts[x] = _fit_candidate(T, Z, W, onset=x, starts=st, bounds=bounds, **kw)
         return pts[x]
 
     c = at(onset)
@@ -391,7 +439,7 @@ def refine_onset(T, Z, W, onset, h, *, starts, bounds, lo, hi, h_min=0.0, **kw):
     best = min(pts.values(), key=lambda f: f.rss)
     move = abs(best.onset - onset)
     h_new = max(0.5 * h, move) if move > 0.05 * h else 0.5 * h
-    return best, h_new
+    return best.fit(), h_new
 
 
 @dataclass(frozen=True, eq=False)

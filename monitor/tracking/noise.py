@@ -100,13 +100,13 @@ class NoiseEstimator:
         self._n[j] = n
         self._new[j] += 1
         if n >= self.n_start and (n < R or self._new[j] >= self.refresh):
-            self._s2[j] = float(np.median(vals[: min(n, R)])) / LN2
+            self._s2[j] = _median(vals[: min(n, R)]) / LN2
             self._new[j] = 0
         if n < 32:
             # the pool, while this probe is young: the median of all values of all probes
             allv = np.concatenate([v[: min(k, R)] for v, k in zip(self._vals, self._n)])
             if allv.size >= self.n_start:
-                self.pool = float(np.median(allv)) / LN2
+                self.pool = _median(allv) / LN2
 
     def sigma2(self, j: int):
         """Estimate for probe j, um^2, or None before there is one. A probe with fewer than
@@ -143,3 +143,12 @@ class NoiseEstimator:
         ne._last = [[(t, complex(re, im)) for (t, re, im) in last] for last in d["last"]]
         ne.pool = d["pool"]
         return ne
+
+
+def _median(a) -> float:
+    """float(np.median(a)) of a finite 1-d array, without np.median's general-axis and NaN
+    handling (the same partition and the same mean of the middle pair: identical values)."""
+    h = a.size // 2
+    if a.size % 2:
+        return float(np.partition(a, h)[h : h + 1].mean())
+    return float(np.partition(a, (h - 1, h))[h - 1 : h + 1].mean())

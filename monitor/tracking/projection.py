@@ -50,9 +50,8 @@ class _Problem:
 
     def __init__(self, T, Z, W, onset, shift=0.0, X=None):
         self.W = W
-        # tau = max(t - onset, 0) - shift: the parameters refer to onset + shift
-        self.tau = np.where(W > 0, np.maximum(T - onset, 0.0) - shift, 0.0)
-        self.tmax = float(np.abs(self.tau).max()) if self.tau.size else 0.0
+        self.T = T
+        self._set_onset(onset, shift)
         a = W.sum(0)
         self.zc = np.where(a > 0, (W * Z).sum(0) / np.where(a > 0, a, 1.0), 0.0)
         self.Z = np.where(W > 0, Z - self.zc, 0.0)
@@ -73,6 +72,19 @@ class _Problem:
             self.r1 = self.r1 - self._cross(self.g1, self.gz)
             self.zz = self.zz - float(self._cross(self.gz, self.gz).real.sum())
         self.a = a
+
+    def _set_onset(self, onset, shift=0.0):
+        # tau = max(t - onset, 0) - shift: the parameters refer to onset + shift
+        self.tau = np.where(self.W > 0, np.maximum(self.T - onset, 0.0) - shift, 0.0)
+        self.tmax = float(np.abs(self.tau).max()) if self.tau.size else 0.0
+
+    def at_onset(self, onset, shift=0.0) -> "_Problem":
+        """The same cells with another onset: everything but tau is shared (it does not
+        depend on the onset), so an onset search sets up its cells once."""
+        pr = object.__new__(_Problem)
+        pr.__dict__.update(self.__dict__)
+        pr._set_onset(onset, shift)
+        return pr
 
     def _cross(self, ga, gb):
         """(X^T W a)^H G^-1 (X^T W b) per probe, (n,): the part of <a, b> the nuisance columns explain."""
@@ -95,16 +107,25 @@ class _Problem:
 
     def basis(self, lam, grad=False):
         """phi(lambda, tau) and, with grad, d phi / d lambda on the cells."""
+        f, E = self._phi(lam)
+        return f, (self._dphi(lam, f, E) if grad else None)
+
+    def _phi(self, lam):
+        """(phi on the cells, exp(lambda tau) or None on the series branch)."""
         tau = self.tau
         if abs(lam) * self.tmax < 1e-3:
             x = lam * tau
-            f = tau * (1 + x * (0.5 + x * (1 / 6 + x / 24)))
-            df = tau * tau * (0.5 + x * (1 / 3 + x * (1 / 8 + x / 30))) if grad else None
-            return f, df
+            return tau * (1 + x * (0.5 + x * (1 / 6 + x / 24))), None
         E = np.exp(np.minimum((lam * tau).real, 600.0) + 1j * (lam * tau).imag)  # no overflow far back
-        f = (E - 1.0) / lam
-        df = (tau * E - f) / lam if grad else None
-        return f, df
+        return (E - 1.0) / lam, E
+
+    def _dphi(self, lam, f, E):
+        """d phi / d lambda on the cells, from :meth:`_phi`'s values."""
+        tau = self.tau
+        if E is None:
+            x = lam * tau
+            return tau * tau * (0.5 + x * (1 / 3 + x * (1 / 8 + x / 30)))
+        return (tau * E - f) / lam
 
     def rss_many(self, lams):
         """The RSS of :meth:`solve` for each lambda of ``lams`` (no gradient), in one pass."""
@@ -137,13 +158,16 @@ class _Problem:
         return np.maximum(self.zz - (p.conj() * r1 + v.conj() * r2).real.sum(1), 0.0)
 
     def solve(self, lam, grad=False):
+        """The linear parameters and RSS at lambda; with grad, the Gauss-Newton sums too
+        (:meth:`add_grad` adds them to a solve made without)."""
         W, Z = self.W, self.Z
-        f, df = self.basis(lam, grad)
+        f, E = self._phi(lam)
         Wf = W * f
         a, r1 = self.a, self.r1
         bq = Wf.sum(0)
         d = (Wf * f.conj()).real.sum(0)
         r2 = (Wf.conj() * Z).sum(0)
+        gf = None
         if self.X is not None:
             gf = np.einsum("kqn,kn->qn", self.XW, f)
             bq = bq - self._cross(self.g1, gf)
@@ -156,27 +180,35 @@ class _Problem:
         v = np.where(active, (a * r2 - bq.conj() * r1) / sdet, 0.0)
         # at the LS solution rss = z^H W z - theta^H B^H W z
         rss = max(self.zz - float((p.conj() * r1 + v.conj() * r2).real.sum()), 0.0)
-        out = {"lam": lam, "p": p, "v": v, "f": f, "rss": rss, "a": a, "bq": bq, "d": d, "det": sdet, "active": active}
-        if grad:
-            Wdf = W * df
-            u1 = Wdf.sum(0)  # sum w dphi
-            u2 = (Wdf * f.conj()).sum(0)  # sum w conj(phi) dphi
-            u3 = (Wdf.conj() * Z).sum(0)  # sum w conj(dphi) z
-            u4 = (Wdf.conj() * f).sum(0)  # sum w conj(dphi) phi
-            u5 = (Wdf * df.conj()).real.sum(0)  # sum w |dphi|^2
-            if self.X is not None:
-                gd = np.einsum("kqn,kn->qn", self.XW, df)
-                u1 = u1 - self._cross(self.g1, gd)
-                u2 = u2 - self._cross(gf, gd)
-                u3 = u3 - self._cross(gd, self.gz)
-                u4 = u4 - self._cross(gd, gf)
-                u5 = u5 - self._cross(gd, gd).real
-            s1, s2 = v * u1, v * u2  # B^H W D with D = v dphi
-            num = complex(np.where(active, v.conj() * (u3 - p * u1.conj() - v * u4), 0.0).sum())
-            mdd = np.where(active, np.abs(v) ** 2 * u5, 0.0)
-            q = np.where(active, (d * np.abs(s1) ** 2 + a * np.abs(s2) ** 2 - 2 * (s1.conj() * bq * s2).real) / sdet, 0.0)
-            out.update(s1=s1, s2=s2, num=num, mll=float(mdd.sum()), den=float((mdd - q).sum()), df=df)
-        return out
+        out = {"lam": lam, "p": p, "v": v, "f": f, "rss": rss, "a": a, "bq": bq, "d": d, "det": sdet, "active": active,
+               "_E": E, "_gf": gf}
+        return self.add_grad(out) if grad else out
+
+    def add_grad(self, s):
+        """The solve ``s`` with the Gauss-Newton sums (s1, s2, num, mll, den, df) added."""
+        W, Z = self.W, self.Z
+        lam, f, p, v, a, bq, d, sdet, active = s["lam"], s["f"], s["p"], s["v"], s["a"], s["bq"], s["d"], s["det"], s["active"]
+        gf = s["_gf"]
+        df = self._dphi(lam, f, s["_E"])
+        Wdf = W * df
+        u1 = Wdf.sum(0)  # sum w dphi
+        u2 = (Wdf * f.conj()).sum(0)  # sum w conj(phi) dphi
+        u3 = (Wdf.conj() * Z).sum(0)  # sum w conj(dphi) z
+        u4 = (Wdf.conj() * f).sum(0)  # sum w conj(dphi) phi
+        u5 = (Wdf * df.conj()).real.sum(0)  # sum w |dphi|^2
+        if self.X is not None:
+            gd = np.einsum("kqn,kn->qn", self.XW, df)
+            u1 = u1 - self._cross(self.g1, gd)
+            u2 = u2 - self._cross(gf, gd)
+            u3 = u3 - self._cross(gd, self.gz)
+            u4 = u4 - self._cross(gd, gf)
+            u5 = u5 - self._cross(gd, gd).real
+        s1, s2 = v * u1, v * u2  # B^H W D with D = v dphi
+        num = complex(np.where(active, v.conj() * (u3 - p * u1.conj() - v * u4), 0.0).sum())
+        mdd = np.where(active, np.abs(v) ** 2 * u5, 0.0)
+        q = np.where(active, (d * np.abs(s1) ** 2 + a * np.abs(s2) ** 2 - 2 * (s1.conj() * bq * s2).real) / sdet, 0.0)
+        s.update(s1=s1, s2=s2, num=num, mll=float(mdd.sum()), den=float((mdd - q).sum()), df=df)
+        return s
 
 
 def _clip(lam, bounds):
@@ -205,10 +237,10 @@ def _gauss_newton(pr, lam, bounds, max_iter=40, tol=1e-2):
             lam_new = _clip(lam + step / (1.0 + mu), bounds)
             if lam_new == lam:
                 break
-            s_new = pr.solve(lam_new, grad=True)
+            s_new = pr.solve(lam_new)  # the Gauss-Newton sums only if the step is taken
             if s_new["rss"] <= s["rss"]:
                 moved = abs(lam_new - lam)
-                lam, s = lam_new, s_new
+                lam, s = lam_new, pr.add_grad(s_new)
                 mu = mu * 0.3
                 accepted = True
                 break

@@ -18,7 +18,7 @@ import math
 import numpy as np
 
 from .checkpoint import copy_json
-from .batch import fit_drift, fit_window, lambda_grid, phi, profile_onset, refine_onset, reframe, screen
+from .batch import _fit_candidate, fit_drift, lambda_grid, phi, profile_onset, refine_onset, reframe, screen
 from .ekf import _dphi1, _phi1, _psd, _real_cov
 from .quality import opposite_probes
 from .speedterm import SpeedTerm, speed_design
@@ -376,7 +376,7 @@ class Regime:
                 t_on = min(float(rows_t[k]), float(Tp[Wp > 0].min()))
                 span = max(rows_t[-1] - t_on, tr._bin_s)
                 starts = [fit.lam, complex(-2.0 / span, 0.0)] + [f.lam for f in post.values()][-1:]
-                post[k] = fit_window(Tp, Zp, Wp, onset=t_on, starts=starts, bounds=bounds, X=xs(slice(k, None)))
+                post[k] = _fit_candidate(Tp, Zp, Wp, onset=t_on, starts=starts, bounds=bounds, X=xs(slice(k, None)))
             return post[k]
 
         def lower(k):  # test: the bound with the joint fit kept before k, over its threshold
@@ -392,7 +392,7 @@ class Regime:
         def gain(k):  # dating: the full ratio, the rows before k refitted too (onset kept)
             if k not in full:
                 f = sep(k)
-                pre = fit_window(T[:k], Z[:k], W[:k], onset=fit.onset, starts=[fit.lam], bounds=bounds, X=xs(slice(None, k)))
+                pre = _fit_candidate(T[:k], Z[:k], W[:k], onset=fit.onset, starts=[fit.lam], bounds=bounds, X=xs(slice(None, k)))
                 full[k] = (tail[0] - pre.rss - f.rss) / max(f.inflation, pre.inflation, 1.0)
             return full[k]
 

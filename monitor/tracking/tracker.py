@@ -163,6 +163,12 @@ class SpiralTracker(AssessMixin):
     def _last_gap_end(self):
         return self.regime.last_gap_end()
 
+    def _window_arrays(self, t_from):
+        return self.regime.window_arrays(t_from)
+
+    def _speed_columns(self, t_from):
+        return self.regime.speed_columns(t_from)
+
     # ------------------------------------------------------------------ public queries
 
     @property
@@ -256,7 +262,8 @@ class SpiralTracker(AssessMixin):
             if not self.gate.check(j, t, z, z - st.correction(j, spd) if st.active else z, spd):
                 return self.estimate
         self._binr.add(j, t, z, spd)
-        return self.estimate
+        c = self._est_cache  # self.estimate, inlined (the hot path)
+        return c[1] if c is not None and c[0] == self._version else self.estimate
 
     def predict(self, t) -> SpiralEstimate | None:
         """Advance to time t without data (explicit dropout: predict only)."""

@@ -18,6 +18,7 @@ refits stay cheap and a checkpoint stays small.
 from __future__ import annotations
 
 import bisect
+from itertools import chain
 
 import numpy as np
 
@@ -186,17 +187,18 @@ class Window:
         K = len(self.t)
         N = np.zeros((K, n))
         TZ = np.zeros((K, n, 3))
-        idx, vals = [], []
-        for r, cells in enumerate(self.cells):
-            for j, c in cells.items():
-                idx.append(r * n + j)
-                vals.append(c)
-        if idx:
-            v = np.array(vals, float)
+        lens = np.fromiter(map(len, self.cells), np.int64, K)
+        cnt = int(lens.sum())
+        if cnt:
+            j = np.fromiter(chain.from_iterable(map(dict.keys, self.cells)), np.int64, cnt)
+            idx = np.repeat(np.arange(K, dtype=np.int64) * n, lens) + j
+            v = np.fromiter(chain.from_iterable(chain.from_iterable(map(dict.values, self.cells))), float,
+                            4 * cnt).reshape(cnt, 4)
             N.flat[idx] = v[:, 0]
             TZ.reshape(K * n, 3)[idx] = v[:, 1:]
+        sp = np.fromiter(chain.from_iterable(self.speed), float, 2 * K).reshape(K, 2)
         return {"bin_s": self.bin_s, "fine": self.fine, "resolution": self.resolution, "t": pack(self.t),
-                "span": pack(self.span), "n": pack(N, "i8"), "tz": pack(TZ), "speed": pack(np.array(self.speed).reshape(K, 2))}
+                "span": pack(self.span), "n": pack(N, "i8"), "tz": pack(TZ), "speed": pack(sp)}
 
     @classmethod
     def from_dict(cls, d: dict) -> "Window":
