@@ -19,7 +19,8 @@ from scipy.stats import norm as _norm
 
 from .ekf import _complex_cov
 from .quality import speed_moves
-from .results import Forecast, SpiralEstimate, _fi, _num, _ro
+from .checkpoint import copy_json
+from .results import Forecast, SpiralEstimate, _fi, _num, _ro, estimate_from_dict
 from .limitcycle import LIMIT_CYCLE
 from .batch import fit_window, lambda_grid, screen
 from .states import CONFIRMED, STEADY, Evidence, PostGap
@@ -47,58 +48,89 @@ def post_gap_test(T, Z, W, lam, cfg, X=None) -> PostGap:
     return PostGap(z=z, sign=1 if f1.lam.imag > 0 else -1, omega=float(f1.lam.imag), omega_std=f1.std_omega)
 
 
-class AssessMixin:
+class Assessor:
+    """Statistics, the state machine's evidence, forecast, the estimate and the alarms it raises.
+
+    Owns the forecast, the held estimate (the last rotating one, held while the filter
+    restarts) and the counts and noise as of the last state change (``snap``,
+    ``snap_noise``: what the estimate reports). Reads the filter, the regime, the window,
+    the state machine and the limit-cycle stage of the tracker ``tr``; raises alarms
+    through it.
+    """
+
+    def __init__(self, tr):
+        self.tr = tr
+        self.forecast = None
+        self.held = None  # last estimate with a rotation while suspected or confirmed
+        self.snap = dict(tr._seg_counts)  # counts at the last state change (in the estimate)
+        self.snap_noise = []
+
+    def to_dict(self) -> dict:
+        return {"forecast": copy_json(self.forecast), "held": None if self.held is None else self.held.to_dict(),
+                "snap": dict(self.snap), "snap_noise": list(self.snap_noise)}
+
+    @classmethod
+    def from_dict(cls, tr, d: dict) -> "Assessor":
+        a = cls(tr)
+        a.forecast = copy_json(d["forecast"])
+        a.held = estimate_from_dict(d["held"])
+        a.snap, a.snap_noise = dict(d["snap"]), list(d["snap_noise"])
+        return a
     """Statistics, the state machine's evidence, forecast and the estimate."""
 
     def _stats(self):
         """Test statistics: z (likelihood ratio, last refit), rotating chi2, observed turned angle, n probes."""
-        x = self._ekf.x
-        if self._frozen:
+        tr = self.tr
+        x = tr.filter.ekf.x
+        if tr.filter.frozen:
             return 0.0, 0.0, 0.0, 0
         lam = complex(x[-2], x[-1])
         chi, k = 0.0, 0
-        for j in range(self._ekf.n):
-            if not self._in_ekf[j]:
+        for j in range(tr.filter.ekf.n):
+            if not tr.filter.in_ekf[j]:
                 continue
             r, vr = self._rotating(j)
             if vr > 0 and math.isfinite(vr):
                 chi += abs(r) ** 2 / vr
                 k += 1
-        on, t = self._reg["onset"], self._t_x
+        on, t = tr.regime.reg["onset"], tr.filter.t_x
         om = abs(lam.imag)
         # the angle turned while there were data: a rotation is seen, never inferred across a dropout
-        turned = om * max(t - on - self._gap_time(on, t), 0.0)
+        turned = om * max(t - on - tr.regime.gap_time(on, t), 0.0)
         # after a dropout that could hide 1/8 turn, the rotation must be seen again on twice the
         # angle the tests ask for (a fit can turn inside the dropout: docs/tracker.md, "Dropouts")
         t_big = self._big_gap_end(om)
         if t_big is not None:
             turned = min(turned, 0.5 * om * (t - t_big))
-        return self._reg["z_lr"], chi, turned, k
+        return tr.regime.reg["z_lr"], chi, turned, k
 
     def _big_gap_end(self, om):
         """End (s) of the last dropout after the onset that could hide 1/8 turn at |omega| =
         ``om`` (rad/s), or None."""
-        on = self._reg["onset"]
-        big = [b for a, b in self._reg.get("gaps", []) if b > on and om * (b - max(a, on)) >= math.pi / 4]
+        tr = self.tr
+        on = tr.regime.reg["onset"]
+        big = [b for a, b in tr.regime.reg.get("gaps", []) if b > on and om * (b - max(a, on)) >= math.pi / 4]
         return big[-1] if big else None
 
     def _post_gap(self, om):
         """The rotation test on the data after the last dropout that could hide 1/8 turn alone
         (:func:`post_gap_test`), or None without such a dropout (or once a whole turn of data
         follows it: then the regime's fit is dominated by what was seen after it)."""
+        tr = self.tr
         t_big = self._big_gap_end(om)
-        if t_big is None or om * (self._t_x - t_big) >= 2 * math.pi:
+        if t_big is None or om * (tr.filter.t_x - t_big) >= 2 * math.pi:
             return None
-        T, Z, W, K = self._window_arrays(t_big)
+        T, Z, W, K = tr.regime.window_arrays(t_big)
         if K < 6:
             return PostGap(0.0, 0, math.nan, math.inf)
-        des = self._speed_columns(t_big)
-        lam = complex(self._ekf.x[-2], self._ekf.x[-1])
-        return post_gap_test(T, Z, W, lam, self.config, X=des[0] if des is not None else None)
+        des = tr.regime.speed_columns(t_big)
+        lam = complex(tr.filter.ekf.x[-2], tr.filter.ekf.x[-1])
+        return post_gap_test(T, Z, W, lam, tr.config, X=des[0] if des is not None else None)
 
     def _rotating(self, j):
         """r_j = v_j / lambda and its complex variance (delta method)."""
-        x, P = self._ekf.x, self._ekf.P
+        tr = self.tr
+        x, P = tr.filter.ekf.x, tr.filter.ekf.P
         m = x.size
         lam = complex(x[-2], x[-1])
         if lam == 0:
@@ -114,72 +146,76 @@ class AssessMixin:
 
     def _detect(self):
         """Hand the evidence of the last refit to the state machine; raise its alarms."""
-        reg = self._reg
-        t = self._t_x
+        tr = self.tr
+        reg = tr.regime.reg
+        t = tr.filter.t_x
         z_w, chi, turned, k = self._stats()
-        om = self._ekf.x[-1]
+        om = tr.filter.ekf.x[-1]
         moved = 0.0
-        if reg["moving"] and not self._frozen:
+        if reg["moving"] and not tr.filter.frozen:
             # the stretch the rotation test looks at: from the onset, at least the last 32 bins
             # (a speed that turns round inside a short stretch moves little in it)
-            t_from = min(reg["onset"], self._win.t[-1] - 32 * self._bin_s)
-            change, se = self._win.speed_change(self._win.index(t_from))
-            if speed_moves(change, se, self.config.speed_steady_rpm):
+            t_from = min(reg["onset"], tr._win.t[-1] - 32 * tr._bin_s)
+            change, se = tr._win.speed_change(tr._win.index(t_from))
+            if speed_moves(change, se, tr.config.speed_steady_rpm):
                 moved = change
         om_ref = abs(om)  # a confirmed spiral: dropouts that could hide 1/8 turn at its rate
-        if self._sm.state == CONFIRMED and self._sm.confirmed_period:
-            om_ref = max(om_ref, 2 * math.pi / self._sm.confirmed_period)
+        if tr._sm.state == CONFIRMED and tr._sm.confirmed_period:
+            om_ref = max(om_ref, 2 * math.pi / tr._sm.confirmed_period)
         post = self._post_gap(om_ref) if reg["moving"] else None
-        ev = Evidence(t=t, z=z_w, chi=chi, k=k, omega=om, omega_std=math.sqrt(max(self._ekf.P[-1, -1], 0.0)),
+        ev = Evidence(t=t, z=z_w, chi=chi, k=k, omega=om, omega_std=math.sqrt(max(tr.filter.ekf.P[-1, -1], 0.0)),
                       turned=turned, moving=reg["moving"], adequate=reg["adequate"], prev_sign=reg.get("prev_sign", 0),
-                      noise_ready=self._noise_ready(), age_s=t - reg["t_start"],
-                      data_s=t - max(reg["t_start"], self._last_gap_end()), speed_moved_rpm=moved, post=post)
-        was = self._sm.state
-        out, forecast = self._sm.step(ev)
+                      noise_ready=tr._noise_ready(), age_s=t - reg["t_start"],
+                      data_s=t - max(reg["t_start"], tr.regime.last_gap_end()), speed_moved_rpm=moved, post=post)
+        was = tr._sm.state
+        out, forecast = tr._sm.step(ev)
         if forecast:
             self._update_forecast()
-        if self._sm.state == STEADY:
-            self._forecast = None
-            self._held = None
-            self._lc.reset()
-        elif self._sm.state == CONFIRMED:
+        if tr._sm.state == STEADY:
+            self.forecast = None
+            self.held = None
+            tr._lc.reset()
+        elif tr._sm.state == CONFIRMED:
             self._last_turn()
         for kind, what in out:
             if not kind:
-                self._touch()
+                tr._touch()
                 continue
             if kind in ("suspected", "confirmed"):
                 what = self._reason(what, z_w, turned)
-            self._alarm(t, kind, self._probe_names(), what)
-        if was == CONFIRMED or self._sm.state == CONFIRMED:
+            tr._alarm(t, kind, self._probe_names(), what)
+        if was == CONFIRMED or tr._sm.state == CONFIRMED:
             self._check_limit()
-        if self._sm.state != STEADY and not self._frozen:
-            self._touch()
-            est = self.estimate  # the rotation to hold if the filter restarts
+        if tr._sm.state != STEADY and not tr.filter.frozen:
+            tr._touch()
+            est = tr.estimate  # the rotation to hold if the filter restarts
             if math.isfinite(est.period_s) and math.isfinite(est.omega_std):
-                self._held = est
+                self.held = est
 
     def _last_turn(self):
         """Growth from turn to turn and the limit cycle (:mod:`monitor.tracking.limitcycle`)."""
-        om = abs(self._ekf.x[-1]) if not self._frozen else 0.0
-        per = 2 * math.pi / om if om else (self._held.period_s if self._held is not None else math.nan)
-        self._lc.assess(self._t_x, self._ekf.n, per, kg=self._growth_quantile(), tol=self.config.limit_circle_tol)
+        tr = self.tr
+        om = abs(tr.filter.ekf.x[-1]) if not tr.filter.frozen else 0.0
+        per = 2 * math.pi / om if om else (self.held.period_s if self.held is not None else math.nan)
+        tr._lc.assess(tr.filter.t_x, tr.filter.ekf.n, per, kg=self._growth_quantile(), tol=tr.config.limit_circle_tol)
 
     def _growth_quantile(self):
-        kg = self._thr_cache.get("kg")
+        tr = self.tr
+        kg = tr._thr_cache.get("kg")
         if kg is None:
-            kg = self._thr_cache["kg"] = float(_norm.isf((1 - self.config.growth_confidence) / 2))
+            kg = tr._thr_cache["kg"] = float(_norm.isf((1 - tr.config.growth_confidence) / 2))
         return kg
 
     def _check_limit(self):
-        cfg = self.config
-        f = self._forecast
-        if self._sm.state != CONFIRMED or f is None or self._reg["limit_alarm"]:
+        tr = self.tr
+        cfg = tr.config
+        f = self.forecast
+        if tr._sm.state != CONFIRMED or f is None or tr.regime.reg["limit_alarm"]:
             return
-        t = self._t_x
+        t = tr.filter.t_x
         if f["t_s"] is not None and f["t_s"] - t <= cfg.limit_warning_s:
-            self._reg["limit_alarm"] = True
-            self._alarm(t, "limit", (f["probe"],), f"{f['probe']} forecast to reach {f['limit']:.0f} um pp in "
+            tr.regime.reg["limit_alarm"] = True
+            tr._alarm(t, "limit", (f["probe"],), f"{f['probe']} forecast to reach {f['limit']:.0f} um pp in "
                                                    f"{max(f['t_s'] - t, 0.0) / 3600:.1f} h "
                                                    f"(90 % interval {self._fmt_h(f['t_lo_s'], t)} to "
                                                    f"{self._fmt_h(f['t_hi_s'], t)} h)")
@@ -189,10 +225,12 @@ class AssessMixin:
         return "inf" if x is None else f"{max(x - t, 0.0) / 3600:.1f}"
 
     def _probe_names(self):
-        return tuple(self._probes[j] for j in range(len(self._probes)) if self._in_ekf[j])
+        tr = self.tr
+        return tuple(tr._probes[j] for j in range(len(tr._probes)) if tr.filter.in_ekf[j])
 
     def _reason(self, what, z_w, turned):
-        x = self._ekf.x
+        tr = self.tr
+        x = tr.filter.ekf.x
         om, al = x[-1], x[-2]
         per = 2 * math.pi / abs(om) if om else math.inf
         return (f"{what}: {'forward' if om > 0 else 'backward'}, period {per / 60:.1f} min, growth per turn "
@@ -203,14 +241,15 @@ class AssessMixin:
     # ------------------------------------------------------------------ forecast
 
     def _update_forecast(self):
-        cfg = self.config
-        self._forecast = None
-        if cfg.amplitude_limit_um_pp is None or self._frozen:
+        tr = self.tr
+        cfg = tr.config
+        self.forecast = None
+        if cfg.amplitude_limit_um_pp is None or tr.filter.frozen:
             return
-        x, P = self._ekf.x, self._ekf.P
+        x, P = tr.filter.ekf.x, tr.filter.ekf.P
         if x[-2] <= 0:
             return
-        rng = np.random.default_rng([cfg.seed, self._nbins])
+        rng = np.random.default_rng([cfg.seed, tr.filter.nbins])
         D = cfg.forecast_draws
         try:
             Lc = np.linalg.cholesky(P + np.eye(P.shape[0]) * 1e-18)
@@ -224,8 +263,8 @@ class AssessMixin:
         H = cfg.forecast_horizon_s
         best_t = np.full(D, np.inf)
         best_probe = np.full(D, -1)
-        for j in range(self._ekf.n):
-            if not self._in_ekf[j]:
+        for j in range(tr.filter.ekf.n):
+            if not tr.filter.in_ekf[j]:
                 continue
             i = 4 * j
             p = X[:, i] + 1j * X[:, i + 1]
@@ -249,13 +288,13 @@ class AssessMixin:
             better = first < best_t
             best_t = np.where(better, first, best_t)
             best_probe = np.where(better, j, best_probe)
-        t = self._t_x
+        t = tr.filter.t_x
         if not np.isfinite(best_t[0]) and not np.isfinite(best_t).any():
             return
         srt = np.sort(best_t)  # inf (never within the horizon) sorts last; quantiles by rank
         q = [float(srt[min(int(round(f * (D - 1))), D - 1)]) for f in (0.05, 0.5, 0.95)]
         j0 = int(best_probe[0]) if best_probe[0] >= 0 else int(np.bincount(best_probe[best_probe >= 0]).argmax())
-        self._forecast = {"limit": float(cfg.amplitude_limit_um_pp), "probe": self._probes[j0], "t_s": _num(t + float(q[1])),
+        self.forecast = {"limit": float(cfg.amplitude_limit_um_pp), "probe": tr._probes[j0], "t_s": _num(t + float(q[1])),
                           "t_lo_s": _num(t + float(q[0])), "t_hi_s": _num(t + float(q[2])),
                           "p": float(np.mean(np.isfinite(best_t))), "t_from": t, "horizon": H}
 
@@ -264,18 +303,20 @@ class AssessMixin:
     def _known_period(self):
         """The period the tracker knows (s): the last confirmed one, else the regime's
         fitted one if plausible (at most twice the longest configured), else None."""
-        if self._sm.confirmed_period:
-            return self._sm.confirmed_period
-        reg = self._reg
+        tr = self.tr
+        if tr._sm.confirmed_period:
+            return tr._sm.confirmed_period
+        reg = tr.regime.reg
         if reg is not None and reg["moving"] and reg["lam"] is not None and reg["lam"][1] != 0:
             per = 2 * math.pi / abs(reg["lam"][1])
-            return per if per <= 2 * self.config.max_period_s else None
+            return per if per <= 2 * tr.config.max_period_s else None
         return None
 
     def _limit_cycle_fields(self, growth, n):
         """limit_cycle_um_pp (per probe) and limit_cycle_period_s of the estimate: NaN unless
         the growth label is a limit cycle of the last turn's fit."""
-        lc = self._lc
+        tr = self.tr
+        lc = tr._lc
         if growth != LIMIT_CYCLE or lc.growth != LIMIT_CYCLE:
             return {}
         r = np.full(n, math.nan)
@@ -283,44 +324,45 @@ class AssessMixin:
         return {"limit_cycle_um_pp": _ro(r), "limit_cycle_period_s": lc.turn_s}
 
     def _build_estimate(self):
-        if self._ekf is None or self._seg is None:
+        tr = self.tr
+        if tr.filter.ekf is None or tr._seg is None:
             return None
-        cfg = self.config
-        x, P = self._ekf.x, self._ekf.P
-        n = self._ekf.n
+        cfg = tr.config
+        x, P = tr.filter.ekf.x, tr.filter.ekf.P
+        n = tr.filter.ekf.n
         m = x.size
         lam = complex(x[-2], x[-1])
-        frozen = self._frozen
-        names = tuple(self._probes[:n])
+        frozen = tr.filter.frozen
+        names = tuple(tr._probes[:n])
         pos = np.array([complex(x[4 * j], x[4 * j + 1]) for j in range(n)])
-        if self._spd.active and self._win.speed and self._win.speed[-1][0]:
-            w_now = self._win.speed[-1][1]  # the filter carries the vector at the reference speed
-            pos = pos + np.array([self._spd.correction(j, w_now) for j in range(n)])
-        noise = np.array(self._snap_noise[:n] + [math.sqrt(self._sigma2(j)) for j in range(len(self._snap_noise), n)])
-        onset = self._reg["onset"] if self._reg is not None else self._t_x
-        gap_s = float(self._gap[1]) if self._gap is not None else 0.0
-        if (frozen or lam == 0) and self._held is not None and self._sm.state != STEADY:
+        if tr.regime.spd.active and tr._win.speed and tr._win.speed[-1][0]:
+            w_now = tr._win.speed[-1][1]  # the filter carries the vector at the reference speed
+            pos = pos + np.array([tr.regime.spd.correction(j, w_now) for j in range(n)])
+        noise = np.array(self.snap_noise[:n] + [math.sqrt(tr._sigma2(j)) for j in range(len(self.snap_noise), n)])
+        onset = tr.regime.reg["onset"] if tr.regime.reg is not None else tr.filter.t_x
+        gap_s = float(tr.filter.gap[1]) if tr.filter.gap is not None else 0.0
+        if (frozen or lam == 0) and self.held is not None and tr._sm.state != STEADY:
             # suspected or confirmed, but the filter restarted (a dropout longer than the
             # longest period, a step, a new regime): the rotation holds at its last estimate
-            h = self._held
-            return replace(h, t=self._t_x, state=self._sm.state, direction=self._sm.direction, probes=names,
-                           position_um=_ro(pos), noise_um=_ro(noise), segment=self._seg["id"],
-                           speed_rpm=self._seg["speed_rpm"], n_samples=self._snap["samples"],
-                           n_outliers=self._snap["outliers"], n_rejected=self._snap["rejected"], gap_s=gap_s)
+            h = self.held
+            return replace(h, t=tr.filter.t_x, state=tr._sm.state, direction=tr._sm.direction, probes=names,
+                           position_um=_ro(pos), noise_um=_ro(noise), segment=tr._seg["id"],
+                           speed_rpm=tr._seg["speed_rpm"], n_samples=self.snap["samples"],
+                           n_outliers=self.snap["outliers"], n_rejected=self.snap["rejected"], gap_s=gap_s)
         if frozen or lam == 0:
             nan_c = np.full(n, complex(math.nan, math.nan))
             cstd = np.array([math.sqrt(max(P[4 * j, 4 * j] + P[4 * j + 1, 4 * j + 1], 0.0)) for j in range(n)])
             return SpiralEstimate(
-                t=self._t_x, state=self._sm.state, direction=self._sm.direction, direction_probability=math.nan,
+                t=tr.filter.t_x, state=tr._sm.state, direction=tr._sm.direction, direction_probability=math.nan,
                 omega_rad_s=math.nan, omega_std=math.inf,
                 period_s=math.nan, period_interval_s=(math.nan, math.nan), alpha_per_s=math.nan, alpha_std=math.inf,
                 growth_per_turn=math.nan, growth="none", probes=names, position_um=_ro(pos), centre_um=_ro(pos),
                 centre_std_um=_ro(cstd), rotating_um=_ro(np.zeros(n, complex)),
                 rotating_std_um=_ro(np.full(n, math.inf)), b_um=_ro(nan_c), b_std_um=_ro(np.full(n, math.inf)),
-                t0=onset, turned_rad=0.0, z_omega=0.0, rotating_chi2=0.0, misfit_ratio=self._reg["misfit"],
-                noise_um=_ro(noise), segment=self._seg["id"], speed_rpm=self._seg["speed_rpm"],
-                n_samples=self._snap["samples"], n_outliers=self._snap["outliers"],
-                n_rejected=self._snap["rejected"], forecast=None, gap_s=gap_s)
+                t0=onset, turned_rad=0.0, z_omega=0.0, rotating_chi2=0.0, misfit_ratio=tr.regime.reg["misfit"],
+                noise_um=_ro(noise), segment=tr._seg["id"], speed_rpm=tr._seg["speed_rpm"],
+                n_samples=self.snap["samples"], n_outliers=self.snap["outliers"],
+                n_rejected=self.snap["rejected"], forecast=None, gap_s=gap_s)
         sd_w = math.sqrt(max(P[m - 1, m - 1], 0.0))
         sd_a = math.sqrt(max(P[m - 2, m - 2], 0.0))
         om, al = lam.imag, lam.real
@@ -333,8 +375,8 @@ class AssessMixin:
         # held at its search bound (its covariance there says nothing)
         at_bound = al - kg * sd_a <= -cfg.alpha_max or al + kg * sd_a >= cfg.alpha_grow_max
         z_w, chi, turned, _ = self._stats()
-        lc = self._lc if self._sm.state == CONFIRMED and self._lc.growth is not None else None
-        if self._sm.state == STEADY:
+        lc = tr._lc if tr._sm.state == CONFIRMED and tr._lc.growth is not None else None
+        if tr._sm.state == STEADY:
             growth = "none"
         elif lc is not None:
             growth = lc.growth  # the last turn's growth: a spiral that levelled off is a limit cycle
@@ -362,20 +404,20 @@ class AssessMixin:
         rstd = np.sqrt(np.maximum(vr, 0.0))
         cen = pos - rot
         cstd = np.sqrt(np.maximum(vc, 0.0))
-        shift = cmath.exp(-lam * (self._t_x - onset)) if abs(lam * (self._t_x - onset)) < 700 else 0j
+        shift = cmath.exp(-lam * (tr.filter.t_x - onset)) if abs(lam * (tr.filter.t_x - onset)) < 700 else 0j
         fc = None
-        f = self._forecast
-        if f is not None and self._sm.state == CONFIRMED:
+        f = self.forecast
+        if f is not None and tr._sm.state == CONFIRMED:
             fc = Forecast(limit_um_pp=f["limit"], probe=f["probe"], t_s=_fi(f["t_s"]), t_lo_s=_fi(f["t_lo_s"]),
                           t_hi_s=_fi(f["t_hi_s"]), p_within_horizon=f["p"], t_from=f["t_from"], horizon_s=f["horizon"])
         est = SpiralEstimate(
-            t=self._t_x, state=self._sm.state, direction=self._sm.direction,
+            t=tr.filter.t_x, state=tr._sm.state, direction=tr._sm.direction,
             direction_probability=0.5 * math.erfc(-z_w / math.sqrt(2.0)), omega_rad_s=om, omega_std=sd_w, period_s=per,
             period_interval_s=per_iv, alpha_per_s=al, alpha_std=sd_a, growth_per_turn=gpt, growth=growth,
             probes=names, position_um=_ro(pos), centre_um=_ro(cen), centre_std_um=_ro(cstd), rotating_um=_ro(rot),
             rotating_std_um=_ro(rstd), b_um=_ro(rot * shift), b_std_um=_ro(rstd * abs(shift)), t0=onset,
-            turned_rad=turned, z_omega=z_w, rotating_chi2=chi, misfit_ratio=self._reg["misfit"], noise_um=_ro(noise),
-            segment=self._seg["id"], speed_rpm=self._seg["speed_rpm"], n_samples=self._snap["samples"],
-            n_outliers=self._snap["outliers"], n_rejected=self._snap["rejected"], forecast=fc, gap_s=gap_s,
+            turned_rad=turned, z_omega=z_w, rotating_chi2=chi, misfit_ratio=tr.regime.reg["misfit"], noise_um=_ro(noise),
+            segment=tr._seg["id"], speed_rpm=tr._seg["speed_rpm"], n_samples=self.snap["samples"],
+            n_outliers=self.snap["outliers"], n_rejected=self.snap["rejected"], forecast=fc, gap_s=gap_s,
             **self._limit_cycle_fields(growth, n))
         return est

@@ -42,7 +42,7 @@ from __future__ import annotations
 import copy
 import math
 
-from .assess import AssessMixin
+from .assess import Assessor
 from .checkpoint import SCHEMA, copy_json, upgrade
 from .config import TrackerConfig, TrackerError
 from .detector import ChangeDetector
@@ -63,7 +63,7 @@ __all__ = ["Alarm", "Forecast", "SpiralEstimate", "SpiralTracker", "TrackerConfi
 _MAX_ALARMS = 10000
 
 
-class SpiralTracker(AssessMixin):
+class SpiralTracker:
     """Streaming spiral tracker for the probes of one machine section.
 
     ``update(sample)`` consumes one :class:`monitor.io.records.Sample` and returns the
@@ -79,9 +79,9 @@ class SpiralTracker(AssessMixin):
     ``_win`` the open bin and the window, ``filter``
     (:class:`~monitor.tracking.filtering.Filter`), ``_det`` the change detector,
     ``regime`` (:class:`~monitor.tracking.regime.Regime`, the refit scheduler), ``_sm``
-    the state machine, ``_lc`` the limit cycle; the estimate, forecast and alarms are
-    :class:`~monitor.tracking.assess.AssessMixin`'s. The tracker itself holds the probes,
-    the segment, the counters and the alarms.
+    the state machine, ``_lc`` the limit cycle, ``assess``
+    (:class:`~monitor.tracking.assess.Assessor`: statistics, forecast, the estimate). The
+    tracker itself holds the probes, the segment, the counters and the alarms.
     """
 
     def __init__(self, config: TrackerConfig | None = None):
@@ -121,20 +121,18 @@ class SpiralTracker(AssessMixin):
         self.gate = Gate(self, n)
         self._sm = StateMachine(self.config)
         self._det = ChangeDetector(self.config.change_probability, n)
-        self._forecast = None
-        self._held = None  # last estimate with a rotation while suspected or confirmed
         self._seg_counts = {"samples": 0, "outliers": 0, "rejected": 0}
-        self._snap = dict(self._seg_counts)  # counts at the last state change (in the estimate)
-        self._snap_noise = []
+        self.assess = Assessor(self)
         self._lc = LimitCycle()  # growth over the last turn of a confirmed spiral, its limit cycle
 
     def _touch(self):
         """The state changed: the next estimate is rebuilt, with the counts as of now."""
         self._version += 1
-        self._snap = dict(self._seg_counts)
+        a = self.assess
+        a.snap = dict(self._seg_counts)
         ekf = self.filter.ekf
         n = ekf.n if ekf is not None else 0
-        self._snap_noise = [math.sqrt(self._sigma2(j)) for j in range(n)]  # the estimate's noise, as of now
+        a.snap_noise = [math.sqrt(self._sigma2(j)) for j in range(n)]  # the estimate's noise, as of now
 
     def _config_dict(self):
         d = self._thr_cache.get("config")  # the configuration is frozen: its dict once
@@ -146,28 +144,19 @@ class SpiralTracker(AssessMixin):
         """An independent copy (same state, same future)."""
         return SpiralTracker.from_dict(self.to_dict())
 
-    # ------------------------------------------------------------------ the stages' state, as the assessment reads it
+    # ------------------------------------------------------------------ calls of the stages into the assessment
 
-    _ekf = property(lambda self: self.filter.ekf)
-    _frozen = property(lambda self: self.filter.frozen)
-    _t_x = property(lambda self: self.filter.t_x)
-    _in_ekf = property(lambda self: self.filter.in_ekf)
-    _nbins = property(lambda self: self.filter.nbins)
-    _gap = property(lambda self: self.filter.gap)
-    _reg = property(lambda self: self.regime.reg)
-    _spd = property(lambda self: self.regime.spd)
+    def _detect(self):
+        self.assess._detect()
 
-    def _gap_time(self, t_from, t_to):
-        return self.regime.gap_time(t_from, t_to)
+    def _check_limit(self):
+        self.assess._check_limit()
 
-    def _last_gap_end(self):
-        return self.regime.last_gap_end()
+    def _known_period(self):
+        return self.assess._known_period()
 
-    def _window_arrays(self, t_from):
-        return self.regime.window_arrays(t_from)
-
-    def _speed_columns(self, t_from):
-        return self.regime.speed_columns(t_from)
+    def _probe_names(self):
+        return self.assess._probe_names()
 
     # ------------------------------------------------------------------ public queries
 
@@ -201,7 +190,7 @@ class SpiralTracker(AssessMixin):
         """The current estimate (None before the first bin of a segment closes)."""
         if self._est_cache is not None and self._est_cache[0] == self._version:
             return self._est_cache[1]
-        est = self._build_estimate()
+        est = self.assess._build_estimate()
         self._est_cache = (self._version, est)
         return est
 
@@ -364,9 +353,7 @@ class SpiralTracker(AssessMixin):
                 "bin": self._binr.to_dict(), "window": self._win.to_dict(n), "filter": self.filter.to_dict(),
                 "detector": self._det.to_dict(), "regime": self.regime.to_dict(), "states": self._sm.to_dict(),
                 "limit_cycle": self._lc.to_dict(),
-                "assess": {"forecast": copy_json(self._forecast),
-                           "held": None if self._held is None else self._held.to_dict(),
-                           "snap": dict(self._snap), "snap_noise": list(self._snap_noise)},
+                "assess": self.assess.to_dict(),
             },
         }
 
@@ -396,11 +383,7 @@ class SpiralTracker(AssessMixin):
         tr.regime = Regime.from_dict(tr, st["regime"])
         tr._sm = StateMachine.from_dict(tr.config, st["states"])
         tr._lc = LimitCycle.from_dict(st["limit_cycle"])
-        a = st["assess"]
-        tr._forecast = copy.deepcopy(a["forecast"])
-        tr._held = estimate_from_dict(a["held"])
-        tr._snap = dict(a["snap"])
-        tr._snap_noise = list(a["snap_noise"])
+        tr.assess = Assessor.from_dict(tr, st["assess"])
         if tr.filter.ekf is not None:
             tr.gate.refresh()
         return tr
