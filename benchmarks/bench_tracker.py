@@ -628,7 +628,7 @@ def issue12(opts):
     """The benchmark set of issue 12, printed as one table."""
     cases = build_gap_matrix()
     if opts.cases is not None:
-        cases = cases[:: max(len(cases) // opts.cases, 1)][: opts.cases]
+        cases = cases[:: max(len(cases) // max(opts.cases, 1), 1)][: opts.cases]
     if opts.only is not None:
         cases = [c for c in build_gap_matrix() if c["id"] in _ids(opts.only)] + cases * (opts.cases is not None)
         cases = list({c["id"]: c for c in cases}.values())

@@ -25,8 +25,9 @@ def _ev(z=30.0, omega=2 * math.pi / 1800, post=None, **kw):
 
 def test_the_data_after_a_dropout_alone_must_show_the_rotation():
     """A fit across a dropout that turns strongly (z 30) while the data after the dropout
-    alone do not (z 1) raises nothing; the same with z 30 after it is confirmed; a rate after
-    the dropout incompatible with the regime's (an alias across it) is not confirmed."""
+    alone do not (z 1), or turn the other way, or at another rate (an alias across it),
+    raises nothing; with them agreeing it is suspected, then confirmed; a new dropout with
+    too little seen after it does not clear the suspicion."""
     om = 2 * math.pi / 1800
     sm = StateMachine(TrackerConfig())
     assert sm.step(_ev(post=PostGap(z=1.0, sign=1, omega=om, omega_std=0.1 * om)))[0] == []
@@ -34,7 +35,11 @@ def test_the_data_after_a_dropout_alone_must_show_the_rotation():
     sm.step(_ev(post=PostGap(z=30.0, sign=-1, omega=-om, omega_std=0.1 * om)))  # the other direction
     assert sm.state == STEADY
     sm.step(_ev(post=PostGap(z=30.0, sign=1, omega=1.9 * om, omega_std=0.05 * om)))  # not the same rate
-    assert sm.state == SUSPECTED
+    assert sm.state == STEADY
+    sm.step(_ev(turned=0.5, post=PostGap(z=30.0, sign=1, omega=1.05 * om, omega_std=0.05 * om)))
+    assert sm.state == SUSPECTED  # 0.5 rad seen: suspected, too little to confirm
+    sm.step(_ev(turned=0.05, z=3.0, post=PostGap(z=0.0, sign=1, omega=om, omega_std=om)))
+    assert sm.state == SUSPECTED  # a new dropout, too little seen after it: the suspicion holds
     sm.step(_ev(post=PostGap(z=30.0, sign=1, omega=1.05 * om, omega_std=0.05 * om)))
     assert sm.state == CONFIRMED
 

@@ -35,9 +35,9 @@ def post_gap_test(T, Z, W, lam, cfg, X=None) -> PostGap:
     A fit can turn inside a dropout (an alias of the regime's rotation across it): the data
     after it alone must show the rotation, its direction and a compatible rate.
     """
-    rows = W.sum(1) > 0
-    t_on = float(T[rows].min()) if rows.any() else float(np.nanmin(T))
-    span = max(float(T[rows].max()) - t_on, 1.0) if rows.any() else 1.0
+    cells = W > 0  # (T holds any value in an empty cell)
+    t_on = float(T[cells].min()) if cells.any() else float(np.nanmin(T))
+    span = max(float(T[cells].max()) - t_on, 1.0) if cells.any() else 1.0
     starts = [lam] + screen(lambda_grid(span, cfg.omega_max, n_max=60), T, Z, W, t_on, 2, X=X)
     f1 = fit_window(T, Z, W, onset=t_on, starts=starts, bounds=(-cfg.alpha_max, cfg.alpha_grow_max, cfg.omega_max),
                     X=X)

@@ -10,7 +10,8 @@ the alarms of its transitions. Its rules (docs/tracker.md, "Detection states"):
 * ``spiral confirmed``: the same with k_c and p_c, at least ``min_turn_confirm`` turn
   observed, slow misfit <= ``max_misfit``, the same direction at the previous refit, a
   period compatible with the configured range;
-* ``cleared``: a suspicion whose z falls below 0.75 k_s, or whose speed moved;
+* ``cleared``: a suspicion whose z falls below 0.75 k_s, or whose speed moved (not while
+  too little has been seen since a dropout to judge);
 * ``ended``: a confirmed spiral whose regime has seen a quarter of the last confirmed
   period without rotation (or has no motion left), counting only data after the last
   dropout: a gap never ends a spiral.
@@ -113,15 +114,15 @@ class StateMachine:
         om = abs(ev.omega)
         plausible = om >= math.pi / cfg.max_period_s and ev.turned >= math.pi * min(cfg.min_turn_confirm, 0.125)
         ready = ev.noise_ready and ev.k > 0 and ev.moving and plausible and not ev.speed_moved_rpm
-        z, post_ok = ev.z, True
-        if ev.post is not None and self.state != CONFIRMED:  # the data after the dropout alone, too
-            z = min(z, ev.post.z) if ev.post.sign * ev.omega > 0 else 0.0
-            post_ok = ev.post.agrees(ev.omega, ev.omega_std)
-        suspect = ready and z >= k_s and ev.chi >= self._chi2(cfg.p_suspect, 2 * ev.k)
+        z = ev.z
+        # the data after the dropout alone must show the rotation too (not an alias across it)
+        post_ok = (ev.post is None or self.state == CONFIRMED
+                   or (ev.post.z >= k_s and ev.post.agrees(ev.omega, ev.omega_std)))
+        suspect = ready and post_ok and z >= k_s and ev.chi >= self._chi2(cfg.p_suspect, 2 * ev.k)
         in_range = (om + 1.96 * ev.omega_std >= 2 * math.pi / cfg.max_period_s
                     and om - 1.96 * ev.omega_std <= 2 * math.pi / cfg.min_period_s)
         confirm = (suspect and ev.adequate and z >= k_c and ev.chi >= self._chi2(cfg.p_confirm, 2 * ev.k)
-                   and ev.turned >= 2 * math.pi * cfg.min_turn_confirm and in_range and post_ok)
+                   and ev.turned >= 2 * math.pi * cfg.min_turn_confirm and in_range)
         return suspect, confirm, ready
 
     def step(self, ev: Evidence):
@@ -146,7 +147,9 @@ class StateMachine:
                 self.suspect_dir = sgn  # direction changed: the suspicion starts over
                 self.direction = _dir(sgn)
                 out.append(("", ""))  # a change without an alarm
-            elif ev.speed_moved_rpm or not (ready and min(ev.z, ev.post.z if ev.post else ev.z) >= k_s * 0.75):
+            elif self._gap_holds(ev):
+                pass  # too little seen since a dropout to judge: a dropout never clears a suspicion
+            elif ev.speed_moved_rpm or not (ready and ev.z >= k_s * 0.75):
                 self.reset()
                 why = (f"the speed changed by {ev.speed_moved_rpm:.0f} rpm: the vector turns with the speed, "
                        "not with a hot spot" if ev.speed_moved_rpm else
@@ -170,6 +173,13 @@ class StateMachine:
                     out.append(("ended", f"spiral ended: the vector no longer turns (likelihood-ratio z = "
                                          f"{ev.z:.1f}, {ev.data_s / 60:.0f} min of data without rotation)"))
         return out, forecast
+
+    def _gap_holds(self, ev: Evidence) -> bool:
+        """A suspicion whose rotation the regime's fit still shows (z >= 0.75 k_s) holds while
+        the data after the last dropout that could hide 1/8 turn cover less than the angle
+        suspicion needs (their test, :class:`PostGap`, cannot judge yet)."""
+        return (ev.post is not None and not ev.speed_moved_rpm and ev.z >= 0.75 * self.thresholds[0]
+                and ev.turned < math.pi * min(self.cfg.min_turn_confirm, 0.125))
 
     def _post_rotates(self, ev: Evidence, cur: int) -> bool:
         """The data after the last dropout alone still show the rotation (direction ``cur``):
