@@ -9,6 +9,8 @@ import importlib.util
 import math
 from pathlib import Path
 
+import pytest
+
 from test_tracker_issue12 import T0, make, run
 
 from monitor.tracking.states import CONFIRMED, STEADY, SUSPECTED, Evidence, PostGap, StateMachine
@@ -104,3 +106,14 @@ def _bench():
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
+
+
+@pytest.mark.slow
+def test_the_dense_quiet_stream_of_the_benchmark_raises_no_rotation_alarm():
+    """The issue-12 benchmark's quiet stream 'everything, dense' (4 days, 3 probes at 2 s,
+    every defect, no rotation): it raised two suspicions (29.8 h and 82.4 h), each a fit
+    turning inside a dropout of more than an hour that the data after it alone did not show."""
+    bench = _bench()
+    spec = next(s for s in bench.no_spiral_streams(1.0) if s["name"] == "everything, dense")
+    res = bench.run_stream(spec)
+    assert res["alarms"].get("suspected", 0) == 0 and res["alarms"].get("confirmed", 0) == 0, res["alarms"]
