@@ -9,6 +9,8 @@ import importlib.util
 import math
 from pathlib import Path
 
+import pytest
+
 from test_tracker_issue12 import T0, make, run
 
 from monitor.tracking.states import CONFIRMED, STEADY, SUSPECTED, Evidence, PostGap, StateMachine
@@ -25,8 +27,9 @@ def _ev(z=30.0, omega=2 * math.pi / 1800, post=None, **kw):
 
 def test_the_data_after_a_dropout_alone_must_show_the_rotation():
     """A fit across a dropout that turns strongly (z 30) while the data after the dropout
-    alone do not (z 1) raises nothing; the same with z 30 after it is confirmed; a rate after
-    the dropout incompatible with the regime's (an alias across it) is not confirmed."""
+    alone do not (z 1), or turn the other way, or at another rate (an alias across it),
+    raises nothing; with them agreeing it is suspected, then confirmed; a new dropout with
+    too little seen after it does not clear the suspicion."""
     om = 2 * math.pi / 1800
     sm = StateMachine(TrackerConfig())
     assert sm.step(_ev(post=PostGap(z=1.0, sign=1, omega=om, omega_std=0.1 * om)))[0] == []
@@ -34,7 +37,11 @@ def test_the_data_after_a_dropout_alone_must_show_the_rotation():
     sm.step(_ev(post=PostGap(z=30.0, sign=-1, omega=-om, omega_std=0.1 * om)))  # the other direction
     assert sm.state == STEADY
     sm.step(_ev(post=PostGap(z=30.0, sign=1, omega=1.9 * om, omega_std=0.05 * om)))  # not the same rate
-    assert sm.state == SUSPECTED
+    assert sm.state == STEADY
+    sm.step(_ev(turned=0.5, post=PostGap(z=30.0, sign=1, omega=1.05 * om, omega_std=0.05 * om)))
+    assert sm.state == SUSPECTED  # 0.5 rad seen: suspected, too little to confirm
+    sm.step(_ev(turned=0.05, z=3.0, post=PostGap(z=0.0, sign=1, omega=om, omega_std=om)))
+    assert sm.state == SUSPECTED  # a new dropout, too little seen after it: the suspicion holds
     sm.step(_ev(post=PostGap(z=30.0, sign=1, omega=1.05 * om, omega_std=0.05 * om)))
     assert sm.state == CONFIRMED
 
@@ -99,3 +106,14 @@ def _bench():
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
+
+
+@pytest.mark.slow
+def test_the_dense_quiet_stream_of_the_benchmark_raises_no_rotation_alarm():
+    """The issue-12 benchmark's quiet stream 'everything, dense' (4 days, 3 probes at 2 s,
+    every defect, no rotation): it raised two suspicions (29.8 h and 82.4 h), each a fit
+    turning inside a dropout of more than an hour that the data after it alone did not show."""
+    bench = _bench()
+    spec = next(s for s in bench.no_spiral_streams(1.0) if s["name"] == "everything, dense")
+    res = bench.run_stream(spec)
+    assert res["alarms"].get("suspected", 0) == 0 and res["alarms"].get("confirmed", 0) == 0, res["alarms"]
