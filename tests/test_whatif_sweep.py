@@ -7,6 +7,7 @@ import contextlib
 import io
 import json
 import socket
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -80,6 +81,11 @@ def test_sweep_points_physics(demo):
 
 
 def test_cluster_equals_serial_and_errors_are_rows(demo):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from bench_whatif import _max_rel_diff
+
+    assert _max_rel_diff({"a": [1.0, "x"]}, {"a": [1.0 + 1e-15, "x"]}) < 1e-14
+    assert _max_rel_diff({"a": [1.0, "x"]}, {"a": [1.0, "y"]}) == float("inf")
     q, p = _qp(demo)
     mods = [*sweep_modifications("pedestal.END.kx_factor=0.5:2:3:log"),
             parse_modification({"name": "no damping", "bearing": [{"name": "END", "cxx": -1.0}]}, "bad.toml"),
@@ -90,7 +96,10 @@ def test_cluster_equals_serial_and_errors_are_rows(demo):
     a, b = serial.to_dict(), cluster.to_dict()
     for d in (a, b):
         d.pop("seconds"), d.pop("cluster")
-    assert a == b
+    # every text, flag, shape and None equal; numbers equal up to the last digits a BLAS
+    # with another thread count may change (Dask workers run one; bench_whatif.py shows
+    # both bit for bit with OMP_NUM_THREADS=1)
+    assert _max_rel_diff(a, b) < 1e-9
     assert a["n"] == 5 and a["n_errors"] == 1
     assert "cxx would be negative" in a["rows"][3]["error"] and a["rows"][3]["h_star_rated"] is None
     assert a["rows"][3]["name"] == "no damping" and a["results"][3] is None
