@@ -139,9 +139,9 @@ class Filter:
         elif tr.regime.reg is not None:
             reg = tr.regime.reg
             reg["gaps"] = (reg.get("gaps", []) + [[t_prev, t]])[-16:]
-        per = tr._known_period()
+        per = tr.assess._known_period()
         turns = f" = {L / per:.2f} turn" if per else ""
-        tr._alarm(t, "gap", tr._probe_names() or tuple(tr._probes),
+        tr._alarm(t, "gap", tr.assess._probe_names() or tuple(tr._probes),
                   f"dropout: no data for {L:.0f} s{turns} (from t={t_prev:.0f} s); "
                   + ("longer than the longest period: tracking restarts, " if restart else
                      "the filter predicts across it, ") + f"state held ({tr._sm.state})")

@@ -563,7 +563,7 @@ class Regime:
         if reg is None:
             return
         if refitted:
-            tr._detect()
+            tr.assess._detect()
             return
         dep, back = tr._det.test()
         t_c = None
@@ -604,9 +604,9 @@ class Regime:
         elif self.refit_due():
             refitted = self.refit("schedule")
         if refitted:
-            tr._detect()
+            tr.assess._detect()
         elif tr._sm.state == CONFIRMED:
-            tr._check_limit()
+            tr.assess._check_limit()
 
     # ------------------------------------------------------------------ checkpoint
 

@@ -144,20 +144,6 @@ class SpiralTracker:
         """An independent copy (same state, same future)."""
         return SpiralTracker.from_dict(self.to_dict())
 
-    # ------------------------------------------------------------------ calls of the stages into the assessment
-
-    def _detect(self):
-        self.assess._detect()
-
-    def _check_limit(self):
-        self.assess._check_limit()
-
-    def _known_period(self):
-        return self.assess._known_period()
-
-    def _probe_names(self):
-        return self.assess._probe_names()
-
     # ------------------------------------------------------------------ public queries
 
     @property
