@@ -28,6 +28,16 @@ def _cfg(tmp_path, url, name, machines):
     return _inproc(d, url, SITE, machines=machines)
 
 
+async def _claims_after_start(cfg) -> dict:
+    """The nats source's /healthz part of a daemon started on ``cfg`` (then stopped)."""
+    d = Daemon(cfg)
+    await d.start()
+    try:
+        return d.health()[1]["sources"]["nats"]
+    finally:
+        await d.shutdown()
+
+
 def test_the_first_claim_holds_and_the_second_daemon_refuses(tmp_path, nats_url):
     a_cfg = _cfg(tmp_path, nats_url, "a", ("TG1", "TG2"))
     b_cfg = _cfg(tmp_path, nats_url, "b", ("TG2", "TG3"))  # TG2 in both: a misconfigured split
@@ -61,13 +71,8 @@ def test_the_first_claim_holds_and_the_second_daemon_refuses(tmp_path, nats_url)
             await b.shutdown()
             await a.shutdown()
         # a clean stop releases the claims: a new daemon gets TG2 at once
-        c = Daemon(b_cfg)
-        await c.start()
-        try:
-            hc = c.health()[1]["sources"]["nats"]
-            assert hc["claims_held"] == 2 and hc["ownership_conflicts"] == {}
-        finally:
-            await c.shutdown()
+        hc = await _claims_after_start(b_cfg)
+        assert hc["claims_held"] == 2 and hc["ownership_conflicts"] == {}
 
     asyncio.run(run())
 
@@ -91,13 +96,8 @@ def test_a_claim_of_a_dead_process_is_taken_over(tmp_path, nats_url):
         stale = {"host": socket.gethostname(), "pid": dead.pid, "config": "killed.toml", "instance": "x"}
         await kv.put(f"SPIRALWATCH.{SITE}_TG7", json.dumps(stale).encode())
         await nc.close()
-        d = Daemon(cfg)
-        await d.start()
-        try:
-            h = d.health()[1]["sources"]["nats"]
-            assert h["claims_held"] == 1 and h["ownership_conflicts"] == {}
-        finally:
-            await d.shutdown()
+        h = await _claims_after_start(cfg)
+        assert h["claims_held"] == 1 and h["ownership_conflicts"] == {}
 
     asyncio.run(run())
 
