@@ -29,6 +29,12 @@
    - (no target) the end of a spiral: latency from the heat input stopping (the vector then
      returns along a straight line) to ``spiral ended``, on 40 cases (:func:`build_end_cases`).
 
+The issue-12 suite (the default) also prints a lower bound of the delay with gap time
+counted: the delay of a tracker that confirms the instant it has seen 0.05 (0.1) turn of
+post-onset data, before and after dropouts together (:func:`data_bound_turns`). Half of the
+cases have a dropout of up to 0.7 turn within 0.15 turn of the onset, so no tracker that
+needs at least that much data can have a gap-counted p95 below the bound's.
+
     python benchmarks/bench_tracker.py [--workers 2] [--cases N] [--days-scale 1] [--json] [--list]
         [--only 9,17] [--streams 7] [--no-runups] [--checkpoint-hours 0]
 
@@ -457,6 +463,23 @@ def build_gap_matrix(seed: int = 20261217, replicates: int = REPLICATES) -> list
     return cases
 
 
+def data_bound_turns(case, q):
+    """The delay, gap time counted, of a tracker that confirms the instant it has seen ``q``
+    turn of data after the onset in all, before and after dropouts together (so it may infer
+    across a gap). It is a lower bound for every tracker that needs at least ``q`` turn of
+    post-onset data: the gap-counted delay target cannot be met below it. In turns."""
+    P = case["period_s"]
+    t, ts, need = case["pre_turns"] * P, case["pre_turns"] * P, q * P  # s after T0, like the gaps
+    for a, L in sorted(case["gaps"]):
+        if a + L <= t:
+            continue
+        if a - t >= need:
+            break
+        need -= max(a - t, 0.0)
+        t = a + L
+    return (t + need - ts) / P
+
+
 def _gap_of(t, gaps, P, ts):
     """The gap (index) that time t lies in or within a quarter period after, else None."""
     for i, (a, L) in enumerate(gaps):
@@ -659,6 +682,8 @@ def issue12(opts):
     delays = [r["delay_turns"] for r in big]
     missed = [r["id"] for r in big if not r["confirmed"]]
     net = [r["delay_data_turns"] for r in big]
+    strong = {c["id"]: c for c in build_gap_matrix()}
+    bounds = {q: [data_bound_turns(strong[r["id"]], q) for r in big] for q in (0.05, 0.1)}
     quiet_alarms = sum(s["alarms"].get("suspected", 0) + s["alarms"].get("confirmed", 0) for s in st)
     runup_alarms = sum(r["rotation_alarms"] for r in ru)
     vec = sum(r["vectors"] for r in gap + st + ru)
@@ -670,6 +695,8 @@ def issue12(opts):
         ("delay p95", f"{_pct(delays, 95):.3f} turn", "<= 0.5", _pct(delays, 95) <= 0.5),
         ("delay less the dropout time in it, median (p95)", f"{_pct(net, 50):.3f} ({_pct(net, 95):.3f}) turn", "-",
          True),
+        *[(f"bound: any tracker needing {q:g} turn of data, median (p95)",
+           f"{_pct(b, 50):.3f} ({_pct(b, 95):.3f}) turn", "-", True) for q, b in bounds.items()],
         ("missed strong spirals (|b| >= 5 sigma)", f"{len(missed)} of {len(big)}", "0", not missed),
         ("false ends during gaps (all false ends)", f"{sum(r['false_ends_gap'] for r in gap)} "
          f"({sum(r['false_ends'] for r in gap)})", "0", sum(r["false_ends_gap"] for r in gap) == 0),
@@ -688,7 +715,9 @@ def issue12(opts):
            "delay_median_turns": _pct(delays, 50), "delay_p95_turns": _pct(delays, 95), "missed_strong": missed,
            "false_ends": sum(r["false_ends"] for r in gap), "false_ends_gap": sum(r["false_ends_gap"] for r in gap),
            "quiet_alarms": quiet_alarms, "runup_alarms": runup_alarms, "mixed_vectors_per_s": mixed,
-           "best_vectors_per_s": best["per_s"], "checkpoint": ck, "streams": st, "runups": ru, "per_case": gap,
+           "best_vectors_per_s": best["per_s"],
+           "delay_bound_turns": {f"{q:g}": {"median": _pct(b, 50), "p95": _pct(b, 95)} for q, b in bounds.items()},
+           "checkpoint": ck, "streams": st, "runups": ru, "per_case": gap,
            "targets": {name: {"value": v, "pass": bool(p)} for name, v, _, p in rows}}
     if opts.save:
         Path(opts.save).write_text(json.dumps(out, default=float))
