@@ -19,8 +19,11 @@ through the stages (docs/tracker.md says why each exists and what its rules are)
 5. the EKF (:class:`~monitor.tracking.filtering.Filter`, :mod:`monitor.tracking.ekf`),
    time-aware: a dropout is predicted across, and it restarts the regime only when
    longer than the longest configured period;
-6. change detection (:class:`~monitor.tracking.detector.ChangeDetector`) and the
-   regimes and refit scheduler (:class:`~monitor.tracking.regime.Regime`);
+6. change detection (:class:`~monitor.tracking.detector.ChangeDetector`), the regimes
+   (:class:`~monitor.tracking.regime.Regimes`), the refit scheduler
+   (:class:`~monitor.tracking.refit.RefitScheduler`) and the change test
+   (:class:`~monitor.tracking.change.ChangeTest`), composed by
+   :class:`~monitor.tracking.regime.Regime`;
 7. the state machine and alarms (:class:`~monitor.tracking.states.StateMachine`,
    :mod:`monitor.tracking.assess`).
 
@@ -78,7 +81,8 @@ class SpiralTracker:
     ``_pq`` probe quality, ``gate`` (:class:`~monitor.tracking.gate.Gate`), ``_binr`` and
     ``_win`` the open bin and the window, ``filter``
     (:class:`~monitor.tracking.filtering.Filter`), ``_det`` the change detector,
-    ``regime`` (:class:`~monitor.tracking.regime.Regime`, the refit scheduler), ``_sm``
+    ``regime`` (:class:`~monitor.tracking.regime.Regime`: the regimes, the refit scheduler
+    and the change test), ``_sm``
     the state machine, ``_lc`` the limit cycle, ``assess``
     (:class:`~monitor.tracking.assess.Assessor`: statistics, forecast, the estimate). The
     tracker itself holds the probes, the segment, the counters and the alarms.
@@ -117,10 +121,10 @@ class SpiralTracker:
         self._binr = Binner(self._bin_s)
         self._win = Window(self._bin_s)
         self.filter = Filter(self, n)
-        self.regime = Regime(self)
         self.gate = Gate(self, n)
         self._sm = StateMachine(self.config)
         self._det = ChangeDetector(self.config.change_probability, n)
+        self.regime = Regime(self)  # after the filter, window, detector and state machine it holds
         self._seg_counts = {"samples": 0, "outliers": 0, "rejected": 0}
         self.assess = Assessor(self)
         self._lc = LimitCycle()  # growth over the last turn of a confirmed spiral, its limit cycle
@@ -313,6 +317,10 @@ class SpiralTracker:
         js = [j for j in range(len(self._probes)) if in_ekf[j]]
         return bool(js) and all(self._ne.ready(j) for j in js) and sum(self._ne.count(j) for j in js) >= 16
 
+    def _count(self, key):
+        """Increment the counter ``key`` (the refit scheduler counts its refits)."""
+        self._counts[key] += 1
+
     def _alarm(self, t, kind, probes, reason):
         self._touch()
         self._alarms.append(Alarm(t=float(t), kind=kind, state=self._sm.state, probes=tuple(probes), reason=reason,
@@ -366,8 +374,8 @@ class SpiralTracker:
         tr._win = Window.from_dict(st["window"])
         tr.filter = Filter.from_dict(tr, st["filter"])
         tr._det = ChangeDetector.from_dict(st["detector"])
-        tr.regime = Regime.from_dict(tr, st["regime"])
         tr._sm = StateMachine.from_dict(tr.config, st["states"])
+        tr.regime = Regime.from_dict(tr, st["regime"])  # holds the filter, window, detector, state machine
         tr._lc = LimitCycle.from_dict(st["limit_cycle"])
         tr.assess = Assessor.from_dict(tr, st["assess"])
         if tr.filter.ekf is not None:
