@@ -189,6 +189,10 @@ def test_refit_scheduler_on_a_steady_vector_freezes_the_filter_on_a_line():
     assert abs(f.pos(0) - C0[0]) < 0.3 and abs(f.pos(1) - C0[1]) < 0.3
     assert s.take_fit() is None  # no moving refit: nothing for the change test
     assert not s.refit_due()  # the schedule just refitted
+    reg["search"] = False
+    for k in range(40):  # machine events: candidate onsets for a wide onset search, the last 32
+        s.hint(100.0 + k)
+    assert reg["search"] and reg["hints"] == [108.0 + k for k in range(32)]
 
 
 def test_refit_scheduler_on_a_spiral_measures_the_rotation_and_restarts_the_filter_from_the_fit():

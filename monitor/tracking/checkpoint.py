@@ -3,7 +3,10 @@
 Schema ``spiralwatch.tracker/4`` (this one) holds the tracker's own fields (probes,
 segment, counters, alarms, segment estimates) and, under ``stages``, each stage's
 ``to_dict``: noise, quality, gate, bin, window, filter, detector, regime, states,
-limit_cycle and assess (forecast, held estimate, the counts of the last state change).
+limit_cycle and assess (forecast, held estimate, the counts of the last state change);
+``regime`` is the regime stages' dicts in one (:class:`~monitor.tracking.regime.Regime`:
+``reg`` of the regimes, ``speed_term`` of the refit scheduler, ``flags`` of the change
+test).
 Schema ``spiralwatch.tracker/2`` (versions 2 and 3) kept the same values in one flat
 dict; :func:`upgrade` maps it onto the stages (version 2 has no speed term and no
 limit-cycle stage: they start empty).

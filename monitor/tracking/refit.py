@@ -80,6 +80,14 @@ class RefitScheduler:
         self.spd = SpeedTerm()  # the vector's dependence on the speed (last refit), per segment
         self.fit_cache = None  # (fit, T, Z, W, X) of the last moving refit; transient, used within one bin
 
+    def hint(self, t):
+        """A candidate onset at t (s), a machine event's time: the next moving refit searches
+        the onset widely, with t among its candidates (the last 32 hints are kept)."""
+        reg = self.regimes.reg
+        if reg is not None:
+            reg["hints"] = (reg["hints"] + [float(t)])[-32:]
+            reg["search"] = True
+
     def take_fit(self):
         """The last moving refit's (fit, T, Z, W, X), or None; forgotten once taken."""
         fc, self.fit_cache = self.fit_cache, None

@@ -237,7 +237,7 @@ class SpiralTracker:
         self._ne.update(j, t, z)  # every valid sample: the noise does not depend on the gate
         # ---- gate (only once the noise is known)
         if flt.in_ekf[j] and self._ne.ready(j):
-            st = self.regime.spd
+            st = self.regime.scheduler.spd  # the speed term of the last refit
             if not self.gate.check(j, t, z, z - st.correction(j, spd) if st.active else z, spd):
                 return self.estimate
         self._binr.add(j, t, z, spd)
@@ -259,10 +259,8 @@ class SpiralTracker:
     def event(self, event):
         """A machine event (:class:`monitor.io.records.Event`): its time becomes a candidate
         onset of the current regime (brushes in or out, load, heat ratio, field current)."""
-        reg = self.regime.reg
-        if reg is not None and event.kind in ("brushes_in", "brushes_out", "load", "heat_ratio", "field_current"):
-            reg["hints"] = (reg["hints"] + [float(event.t)])[-32:]
-            reg["search"] = True
+        if event.kind in ("brushes_in", "brushes_out", "load", "heat_ratio", "field_current"):
+            self.regime.scheduler.hint(event.t)
 
     # ------------------------------------------------------------------ probes, segments
 
