@@ -81,11 +81,12 @@ class SpiralTracker:
     ``_pq`` probe quality, ``gate`` (:class:`~monitor.tracking.gate.Gate`), ``_binr`` and
     ``_win`` the open bin and the window, ``filter``
     (:class:`~monitor.tracking.filtering.Filter`), ``_det`` the change detector,
-    ``regime`` (:class:`~monitor.tracking.regime.Regime`: the regimes, the refit scheduler
-    and the change test), ``_sm``
-    the state machine, ``_lc`` the limit cycle, ``assess``
-    (:class:`~monitor.tracking.assess.Assessor`: statistics, forecast, the estimate). The
-    tracker itself holds the probes, the segment, the counters and the alarms.
+    ``regime`` (:class:`~monitor.tracking.regime.Regime`: the regimes, the refit
+    scheduler and the change test, which hold the window, filter, detector and state
+    machine of the segment: built after them), ``_sm`` the state machine, ``_lc`` the
+    limit cycle, ``assess`` (:class:`~monitor.tracking.assess.Assessor`: statistics,
+    forecast, the estimate). The tracker itself holds the probes, the segment, the
+    counters and the alarms.
     """
 
     def __init__(self, config: TrackerConfig | None = None):
