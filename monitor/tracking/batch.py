@@ -52,6 +52,7 @@ __all__ = ["BatchFit", "DriftFit", "WindowFit", "fit_drift", "fit_spiral", "fit_
            "noise_sigma", "phi", "dphi", "profile_onset", "refine_onset", "reframe", "screen"]
 
 LN2 = math.log(2.0)
+_SCREEN_CELLS = 16384  # lambdas x cells per rss_many call in screen
 
 
 def _ro(a):
@@ -361,8 +362,13 @@ def reframe(T, Z, W, fit: WindowFit, t_ref: float, X=None) -> WindowFit:
 def screen(grid, T, Z, W, onset, n_best=2, X=None, base=None):
     """The ``n_best`` values of ``grid`` with the lowest RSS of the linear solve (no iterations)."""
     pr = _Problem(T, Z, W, onset, X=X) if base is None else base.at_onset(onset)
-    rss = pr.rss_many(grid)
-    return list(np.asarray(grid)[np.argsort(rss)[:n_best]])
+    grid = np.asarray(grid)
+    # a few lambdas at a time: rss_many's (lambdas x cells) temporaries then stay in the CPU
+    # cache (twice as fast on long grids); every lambda's RSS is computed exactly as in one pass
+    step = max(1, _SCREEN_CELLS // max(pr.W.size, 1))
+    rss = np.concatenate([pr.rss_many(grid[i:i + step]) for i in range(0, len(grid), step)]) if len(grid) else \
+        pr.rss_many(grid)
+    return list(grid[np.argsort(rss)[:n_best]])
 
 
 def profile_onset(T, Z, W, candidates, *, starts, bounds, grid=None, n_grid_best=2, refine=5, **kw) -> WindowFit:
