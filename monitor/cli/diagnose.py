@@ -105,7 +105,7 @@ def cmd_diagnose(args) -> int:
         from monitor.apps.cluster import check_scheduler
 
         check_scheduler(args.scheduler)
-    rec = read_any(args.recording)
+    rec = read_any(args.recording, frame=False)  # the samples as columns: no pandas (0.3 s of imports)
     if args.machine is None:  # as replay and report: the machine the recording names
         args.machine = rec.metadata.machine if rec.metadata is not None and rec.metadata.machine else None
         if args.machine is None:

@@ -23,7 +23,7 @@ from dataclasses import replace
 import numpy as np
 
 from spiralwatch_errors import SpiralwatchError
-from monitor.io.records import DataError
+from monitor.io.records import DataError, SampleTable
 
 RPM = math.pi / 30.0
 HEAT_EVENTS = ("brushes_in", "brushes_out", "heat_ratio")
@@ -34,20 +34,31 @@ SPLIT_EVENTS = HEAT_EVENTS + ("load", "field_current")
 
 
 def phasor_table(samples):
-    """(t (N,), Z (N, n) complex NaN-filled, probes, speed (N,)) from a samples DataFrame."""
-    df = samples[samples["quality"] == "good"]
-    if df.empty:
-        raise DataError("the recording has no good-quality samples")
-    probes = list(dict.fromkeys(df["probe"].tolist()))
-    t_all = np.unique(df["t_s"].to_numpy(float))
+    """(t (N,), Z (N, n) complex NaN-filled, probes, speed (N,)) from a samples DataFrame or a
+    :class:`~monitor.io.records.SampleTable` (``read_any(..., frame=False)``: no pandas)."""
+    if isinstance(samples, SampleTable):
+        good = np.array([q == "good" for q in samples.quality], dtype=bool)
+        if not good.any():
+            raise DataError("the recording has no good-quality samples")
+        probe = [p for p, g in zip(samples.probe, good) if g]
+        cols = [samples.t_s[good], samples.amplitude_um_pp[good], samples.phase_lag_deg[good], samples.speed_rpm[good]]
+    else:
+        df = samples[samples["quality"] == "good"]
+        if df.empty:
+            raise DataError("the recording has no good-quality samples")
+        probe = df["probe"].tolist()
+        cols = [df[c].to_numpy(float) for c in ("t_s", "amplitude_um_pp", "phase_lag_deg", "speed_rpm")]
+    t, amp, lag, speed = (np.asarray(c, float) for c in cols)
+    probes = list(dict.fromkeys(probe))
+    t_all = np.unique(t)
     idx = {p: i for i, p in enumerate(probes)}
     Z = np.full((t_all.size, len(probes)), np.nan + 0j)
-    row = np.searchsorted(t_all, df["t_s"].to_numpy(float))
-    col = df["probe"].map(idx).to_numpy()
-    z = 0.5 * df["amplitude_um_pp"].to_numpy(float) * np.exp(-1j * np.deg2rad(df["phase_lag_deg"].to_numpy(float)))
+    row = np.searchsorted(t_all, t)
+    col = np.array([idx[p] for p in probe], dtype=int)
+    z = 0.5 * amp * np.exp(-1j * np.deg2rad(lag))
     Z[row, col] = z
     sp = np.full(t_all.size, np.nan)
-    sp_sum = np.bincount(row, weights=df["speed_rpm"].to_numpy(float), minlength=t_all.size)
+    sp_sum = np.bincount(row, weights=speed, minlength=t_all.size)
     cnt = np.bincount(row, minlength=t_all.size)
     ok = cnt > 0
     sp[ok] = sp_sum[ok] / cnt[ok]

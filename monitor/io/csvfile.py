@@ -35,7 +35,7 @@ from monitor.io.mcapfile import (
     _sample_tuples,
     samples_frame,
 )
-from monitor.io.records import DataError, Metadata, ProbeInfo, Recording
+from monitor.io.records import DataError, Metadata, ProbeInfo, Recording, SampleTable
 from monitor.io.atomic import atomic_path
 
 __all__ = ["read_csv", "write_csv", "parse_time", "LONG_HEADER"]
@@ -414,14 +414,16 @@ def _row_time(cells, tcols, where):
     return None, f"{where} (no time)"
 
 
-def read_csv(path, *, layout: str = "auto", probes=None, speed_rpm: float | None = None) -> Recording:
+def read_csv(path, *, layout: str = "auto", probes=None, speed_rpm: float | None = None,
+             frame: bool = True) -> Recording:
     """Read a long or wide CSV export (``layout`` "auto" detects it).
 
     ``probes``: the known probe names (others are rejected as "unknown probe");
     ``speed_rpm``: the speed to use when the file has no speed column (required then).
     An empty speed cell repeats the last speed of the file (historians store on change).
     Returns a Recording whose samples are sorted by time and whose report counts every
-    rejected row or sample with its row number.
+    rejected row or sample with its row number (``frame=False``: the samples as a
+    :class:`~monitor.io.records.SampleTable`, without pandas).
     """
     path = Path(path)
     header, rows, delim, header_line, unsplit, meta_text = _rows(path)
@@ -573,7 +575,8 @@ def read_csv(path, *, layout: str = "auto", probes=None, speed_rpm: float | None
     else:
         names = list(dict.fromkeys(probes if probes is not None else [c[1] for c in good]))
         md = Metadata(machine="", probes=tuple(ProbeInfo(n) for n in names), source=f"csv:{path.name}")
-    return Recording(samples=samples_frame(good), events=(), metadata=md, truth=None, report=counter.report())
+    return Recording(samples=samples_frame(good) if frame else SampleTable.from_rows(good), events=(), metadata=md,
+                     truth=None, report=counter.report())
 
 
 def _maybe_reverse(cand):
@@ -677,11 +680,12 @@ def _write_wide(w, rows, order) -> int:
     return len(by_t)
 
 
-def read_any(path, *, layout="auto", probes=None, speed_rpm=None) -> Recording:
-    """CSV or MCAP by file extension (.mcap: MCAP; anything else: CSV)."""
+def read_any(path, *, layout="auto", probes=None, speed_rpm=None, frame=True) -> Recording:
+    """CSV or MCAP by file extension (.mcap: MCAP; anything else: CSV); ``frame=False``: the
+    samples as a :class:`~monitor.io.records.SampleTable` (no pandas)."""
     if str(path).lower().endswith(".mcap"):
         from monitor.io.mcapfile import read_mcap
 
-        return read_mcap(path, probes=probes)
-    return read_csv(path, layout=layout, probes=probes, speed_rpm=speed_rpm)
+        return read_mcap(path, probes=probes, frame=frame)
+    return read_csv(path, layout=layout, probes=probes, speed_rpm=speed_rpm, frame=frame)
 

@@ -29,7 +29,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 from mcap.records import Channel, Message, Schema
 from mcap.writer import CompressionType, Writer
 
@@ -48,6 +47,8 @@ from monitor.io.records import (
     ProbeInfo,
     Recording,
     Sample,
+    SampleTable,
+    samples_frame,
 )
 from monitor.io.scan import _Scan
 from monitor.io.schemas import _STATE_FIELDS, BUILTIN_SCHEMAS, MESSAGE_ENCODING, PROFILE, SCHEMA_ENCODING
@@ -113,32 +114,10 @@ def _dumps(d) -> bytes:
     return json.dumps(d, allow_nan=False, separators=(",", ":")).encode()
 
 
-_DEFAULT_STR_DTYPE = pd.Series(["x"]).dtype  # object (pandas 2) or str (pandas 3)
-
-
-def samples_frame(rows) -> pd.DataFrame:
-    """DataFrame with :data:`SAMPLE_COLUMNS` from tuples (t, probe, A, phi, speed, quality),
-    sorted by time (stable: ties keep their order)."""
-    rows = list(rows)
-    cols = list(zip(*rows)) if rows else [()] * 6
-    df = pd.DataFrame(
-        {
-            "t_s": np.asarray(cols[0], dtype=float),
-            "probe": pd.Series(list(cols[1]), dtype=_DEFAULT_STR_DTYPE),
-            "amplitude_um_pp": np.asarray(cols[2], dtype=float),
-            "phase_lag_deg": np.asarray(cols[3], dtype=float),
-            "speed_rpm": np.asarray(cols[4], dtype=float),
-            "quality": pd.Series(list(cols[5]), dtype=_DEFAULT_STR_DTYPE),
-        },
-        columns=list(SAMPLE_COLUMNS),
-    )
-    if len(df) > 1 and not df["t_s"].is_monotonic_increasing:
-        df = df.sort_values("t_s", kind="stable").reset_index(drop=True)
-    return df
-
-
 def _sample_tuples(samples):
     """(t, probe, A, phi, speed, quality) tuples from a DataFrame or an iterable of Sample."""
+    import pandas as pd  # here, not at import: reading a recording for the diagnosis needs no pandas
+
     if isinstance(samples, pd.DataFrame):
         missing = [c for c in SAMPLE_COLUMNS[:5] if c not in samples.columns]
         if missing:
@@ -383,6 +362,8 @@ def write_mcap(path, samples, *, events=(), metadata: Metadata | None = None, tr
     evs.sort(key=lambda e: float(e.t))
     truth_rows = []
     if truth is not None:
+        import pandas as pd
+
         if not isinstance(truth, pd.DataFrame):
             raise DataError(f"truth must be a DataFrame, not {type(truth).__name__}")
         if "t_s" not in truth.columns:
@@ -600,13 +581,15 @@ def iter_samples(path, *, probes=None, report: ReadCounter | None = None):
             yield Sample(*obj)
 
 
-def read_mcap(path, *, probes=None) -> Recording:
+def read_mcap(path, *, probes=None, frame: bool = True) -> Recording:
     """Read a whole recording (validated; see :class:`SampleValidator`).
 
     Samples come back sorted by time (ties in file order), events sorted by time, the
     first ``/metadata`` message, the truth table (or None). A truncated file yields every
     complete message with ``report.truncated`` and ``report.lost`` set; only a file that
     is not MCAP at all (or uses another message encoding) raises :class:`DataError`.
+    ``frame=False``: the samples as a :class:`~monitor.io.records.SampleTable` and the
+    truth as a tuple of row dicts (sorted by time), without importing pandas.
     """
     counter = ReadCounter(str(path))
     rows, events, truth = [], [], []
@@ -621,8 +604,14 @@ def read_mcap(path, *, probes=None) -> Recording:
         elif kind == "metadata":
             md = obj
     events.sort(key=lambda e: e.t)
+    if not frame:
+        truth.sort(key=lambda r: r["t_s"])  # stable, as the DataFrame's sort below
+        return Recording(samples=SampleTable.from_rows(rows), events=tuple(events), metadata=md,
+                         truth=tuple(truth) or None, report=counter.report())
     tdf = None
     if truth:
+        import pandas as pd
+
         tdf = pd.DataFrame.from_records(truth)
         if not tdf["t_s"].is_monotonic_increasing:
             tdf = tdf.sort_values("t_s", kind="stable").reset_index(drop=True)

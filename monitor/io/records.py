@@ -8,7 +8,9 @@ One sample is a measured 1x vector of one probe (THEORY.md section 7):
 
 Times are seconds since the Unix epoch (float64, UTC). These types are the in-memory
 currency of the readers (MCAP, CSV), the simulator, the tracker and the daemon; the
-table form is a pandas DataFrame with the columns of :data:`SAMPLE_COLUMNS`.
+table form is a pandas DataFrame with the columns of :data:`SAMPLE_COLUMNS`
+(:func:`samples_frame`), or, where pandas is not needed, a :class:`SampleTable` of the same
+columns as numpy arrays (the readers' ``frame=False``).
 """
 
 from __future__ import annotations
@@ -156,16 +158,94 @@ class ReadReport:
                 "lost": self.lost, "unit": self.unit}
 
 
+def _sorted_columns(rows):
+    """The six columns (t float array, probe list, A, phi, speed float arrays, quality list) of
+    sample tuples, sorted by time (stable: ties keep their order)."""
+    rows = list(rows)
+    cols = list(zip(*rows)) if rows else [()] * 6
+    t = np.asarray(cols[0], dtype=float)
+    out = [t, list(cols[1]), np.asarray(cols[2], dtype=float), np.asarray(cols[3], dtype=float),
+           np.asarray(cols[4], dtype=float), list(cols[5])]
+    if t.size > 1 and not bool(np.all(t[1:] >= t[:-1])):  # as DataFrame.sort_values(kind="stable")
+        order = np.argsort(t, kind="stable")
+        out = [c[order] if isinstance(c, np.ndarray) else [c[i] for i in order] for c in out]
+    return out
+
+
+def samples_frame(rows):
+    """pandas DataFrame with :data:`SAMPLE_COLUMNS` from tuples (t, probe, A, phi, speed,
+    quality), sorted by time (stable: ties keep their order)."""
+    rows = list(rows)
+    cols = list(zip(*rows)) if rows else [()] * 6
+    return _frame(np.asarray(cols[0], dtype=float), list(cols[1]), np.asarray(cols[2], dtype=float),
+                  np.asarray(cols[3], dtype=float), np.asarray(cols[4], dtype=float), list(cols[5]))
+
+
+def _frame(t, probe, a, phi, speed, quality):
+    import pandas as pd  # here: the readers' frame=False path (the diagnosis) does without pandas
+
+    dtype = pd.Series(["x"]).dtype  # object (pandas 2) or str (pandas 3)
+    df = pd.DataFrame(
+        {
+            "t_s": t,
+            "probe": pd.Series(probe, dtype=dtype),
+            "amplitude_um_pp": a,
+            "phase_lag_deg": phi,
+            "speed_rpm": speed,
+            "quality": pd.Series(quality, dtype=dtype),
+        },
+        columns=list(SAMPLE_COLUMNS),
+    )
+    if len(df) > 1 and not df["t_s"].is_monotonic_increasing:
+        df = df.sort_values("t_s", kind="stable").reset_index(drop=True)
+    return df
+
+
+@dataclass(frozen=True, eq=False)
+class SampleTable:
+    """The sample table as columns, without pandas: what the readers return with ``frame=False``.
+
+    The columns of :data:`SAMPLE_COLUMNS`, sorted by time (stable), ``t_s``,
+    ``amplitude_um_pp``, ``phase_lag_deg`` and ``speed_rpm`` float arrays, ``probe`` and
+    ``quality`` tuples of str. :meth:`to_frame` gives the DataFrame the readers return by
+    default (equal to it). Importing pandas (with pyarrow) takes about a third of a second,
+    more than the diagnosis of a recording spends on its samples.
+    """
+
+    t_s: np.ndarray
+    probe: tuple
+    amplitude_um_pp: np.ndarray
+    phase_lag_deg: np.ndarray
+    speed_rpm: np.ndarray
+    quality: tuple
+
+    @classmethod
+    def from_rows(cls, rows) -> "SampleTable":
+        """From tuples (t, probe, A, phi, speed, quality), sorted by time (stable)."""
+        t, probe, a, phi, speed, quality = _sorted_columns(rows)
+        return cls(t, tuple(probe), a, phi, speed, tuple(quality))
+
+    def __len__(self) -> int:
+        return int(self.t_s.size)
+
+    def to_frame(self):
+        """The pandas DataFrame of :data:`SAMPLE_COLUMNS`."""
+        return _frame(self.t_s, list(self.probe), self.amplitude_um_pp, self.phase_lag_deg, self.speed_rpm,
+                      list(self.quality))
+
+
 @dataclass(frozen=True, eq=False)
 class Recording:
     """A whole recording in memory: samples table, events, metadata, truth, read report.
 
     ``samples`` is a DataFrame with :data:`SAMPLE_COLUMNS`, sorted by time; ``truth`` an
-    optional DataFrame (simulated runs only) with the simulator's ground truth.
+    optional DataFrame (simulated runs only) with the simulator's ground truth. Read with
+    ``frame=False``: ``samples`` a :class:`SampleTable`, ``truth`` a tuple of row dicts
+    sorted by ``t_s`` (or None).
     """
 
-    samples: object  # pandas.DataFrame
+    samples: object  # pandas.DataFrame (or SampleTable)
     events: tuple = ()
     metadata: Metadata | None = None
-    truth: object = None  # pandas.DataFrame or None
+    truth: object = None  # pandas.DataFrame or None (a tuple of dicts with frame=False)
     report: ReadReport | None = None
