@@ -381,6 +381,19 @@ def _version() -> str:
         return "unknown"
 
 
+class _VersionAction(argparse.Action):
+    """``--version``: the installed version, looked up only when asked (importlib.metadata
+    costs tens of milliseconds at every start otherwise)."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS,
+                 help="show program's version number and exit"):
+        super().__init__(option_strings, dest=dest, default=default, nargs=0, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        parser._print_message(f"{parser.prog} {_version()}\n", sys.stdout)
+        parser.exit()
+
+
 def _add_command(sub, cmd: Command) -> None:
     p = sub.add_parser(cmd.name, help=cmd.help, description=cmd.description)
     if cmd.arguments is not None:
@@ -391,7 +404,7 @@ def _add_command(sub, cmd: Command) -> None:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog=PROG, description=DESCRIPTION, epilog=EPILOG,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    parser.add_argument("--version", action=_VersionAction)
     top = parser.add_subparsers(dest="command", metavar="COMMAND", title="commands")
     top.required = True
     group_subs = {}
@@ -417,10 +430,14 @@ PLUGINS += ("monitor.cli.limit",)  # model limit (issue 19); it imports model_cm
 PLUGINS += ("monitor.cli.extract", "monitor.cli.plot")  # extract, plot bode|polar (issue 17)
 
 
-def _load_plugins():
+def _load_plugins(only: str | None = None):
+    """Import the command modules: all, or with ``only`` (a command name) just the module of
+    that name when it is a plugin (``spiralwatch diagnose ...`` compiles and imports one
+    command module, not all of them: the start-up of every run)."""
     import importlib
 
-    for name in PLUGINS:
+    names = (f"monitor.cli.{only}",) if only and f"monitor.cli.{only}" in PLUGINS else PLUGINS
+    for name in names:
         try:
             importlib.import_module(name)
         except ModuleNotFoundError as err:
@@ -430,7 +447,11 @@ def _load_plugins():
 
 def main(argv=None) -> int:
     """Entry point of the ``spiralwatch`` console script; returns the exit code."""
-    _load_plugins()
+    words = sys.argv[1:] if argv is None else list(argv)
+    first = words[0] if words else None
+    _load_plugins(first)
+    if not any(c.name == first and c.group is None for c in COMMANDS):  # a group, an option, a typo: all
+        _load_plugins()
     warnings.showwarning = lambda message, *a, **k: warn(str(message))  # one line each, no source echo
     parser = build_parser()
     try:
