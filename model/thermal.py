@@ -185,14 +185,18 @@ def _Q(speed, q):
     return Q
 
 
-def _mode_loop_gains(system, speed, inputs, xT):
-    """Quasi-static G_k per mode, matched to the modes by their hot-spot shapes."""
+def _mode_loop_gains(system, speed, inputs, xT, prob=None):
+    """Quasi-static G_k per mode, matched to the modes by their hot-spot shapes (``prob``: the
+    ReducedProblem of these hot spots at this speed, whose LU cache already holds E(iW))."""
     mechs = {mechanism_order(h.mechanism) for h in inputs}
     qs = {h.q for h in inputs}
     if len(mechs) != 1 or len(qs) != 1 or speed <= 0:
         return np.full(len(xT), np.nan + 0j)
     k, q = mechs.pop(), qs.pop()
-    E0 = ReducedProblem(system, speed, [h.hotspot for h in inputs]).E(1j * speed, derivative=False)[0]
+    names = [h.hotspot for h in inputs]
+    if prob is None or prob.names != names or prob.speed != float(speed):
+        prob = ReducedProblem(system, speed, names)
+    E0 = prob.E(1j * speed, derivative=False)[0]
     m2 = E0.shape[0]
     hs, vs = sla.eig(1j * speed * np.eye(m2) + _Q(speed, np.full(m2, q)), q * (1j**k) * E0)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -205,7 +209,7 @@ def _mode_loop_gains(system, speed, inputs, xT):
     return out
 
 
-def _finish(system, speed, lam, xT, x_rotor, inputs, diagnostics):
+def _finish(system, speed, lam, xT, x_rotor, inputs, diagnostics, prob=None):
     order = np.argsort(-lam.real)
     lam, xT, x_rotor = lam[order], xT[order], x_rotor[order]
     omega = lam.imag - speed
@@ -234,7 +238,7 @@ def _finish(system, speed, lam, xT, x_rotor, inputs, diagnostics):
         hotspots=tuple(h.hotspot for h in inputs),
         probes=tuple(p.name for p in system.probes),
         inputs=tuple(inputs),
-        loop_gain=_ro(_mode_loop_gains(system, speed, inputs, xT)),
+        loop_gain=_ro(_mode_loop_gains(system, speed, inputs, xT, prob)),
         diagnostics=diagnostics,
     )
 
@@ -460,7 +464,7 @@ def _thermal_reduced(system, speed, inputs, prob=None):
         for j in range(m2 // 2):
             xs[j, 2 * j : 2 * j + 2] = np.array([1, -1j]) / np.sqrt(2)
         x_rot = np.array([prob.E(l, derivative=False)[2] @ x for l, x in zip(lams, xs)])
-        return _finish(system, speed, lams, xs, x_rot, inputs, {"method": "reduced", "exact": "p = 0"})
+        return _finish(system, speed, lams, xs, x_rot, inputs, {"method": "reduced", "exact": "p = 0"}, prob)
     guesses, vecs = _initial_guesses(prob, q, pw, k)
     lams, xs, its, res = [], [], [], []
     for g, v in zip(guesses, vecs.T):
@@ -491,6 +495,7 @@ def _thermal_reduced(system, speed, inputs, prob=None):
             "residual": float(max(res)),
             "factorizations": int(prob.factorizations - f0),
         },
+        prob,
     )
 
 
