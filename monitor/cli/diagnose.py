@@ -73,6 +73,18 @@ def _sd_pair(text: str):
     return vals
 
 
+def _read(path):
+    """The recording with its samples as columns (``frame=False``: no pandas, a third of a
+    second of imports); an MCAP file without importing the CSV reader (read_any's rule)."""
+    if str(path).lower().endswith(".mcap"):
+        from monitor.io.mcapfile import read_mcap
+
+        return read_mcap(path, frame=False)
+    from monitor.io.csvfile import read_any
+
+    return read_any(path, frame=False)
+
+
 def _fmt(x, spec=".3g", none="-"):
     return none if x is None or (isinstance(x, float) and not math.isfinite(x)) else format(x, spec)
 
@@ -92,7 +104,6 @@ def _fmt(x, spec=".3g", none="-"):
 def cmd_diagnose(args) -> int:
     from monitor.diagnosis.diagnosis import diagnose  # here, not at import: the parser stays light
     from monitor.diagnosis.observe import observations_from_recording
-    from monitor.io.csvfile import read_any
 
     if not args.recording.exists():
         raise CliError(f"recording {str(args.recording)!r} does not exist")
@@ -105,7 +116,7 @@ def cmd_diagnose(args) -> int:
         from monitor.apps.cluster import check_scheduler
 
         check_scheduler(args.scheduler)
-    rec = read_any(args.recording, frame=False)  # the samples as columns: no pandas (0.3 s of imports)
+    rec = _read(args.recording)
     if args.machine is None:  # as replay and report: the machine the recording names
         args.machine = rec.metadata.machine if rec.metadata is not None and rec.metadata.machine else None
         if args.machine is None:

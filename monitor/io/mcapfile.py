@@ -30,7 +30,6 @@ from pathlib import Path
 
 import numpy as np
 from mcap.records import Channel, Message, Schema
-from mcap.writer import CompressionType, Writer
 
 from monitor.io.records import (
     EVENT_KINDS,
@@ -138,7 +137,11 @@ def _sample_tuples(samples):
     return out
 
 
-def _compression(name) -> CompressionType:
+def _compression(name):
+    """mcap's CompressionType of ``name`` (mcap.writer imported here: with importlib.metadata and
+    lz4 it costs tens of milliseconds that reading a recording does not need)."""
+    from mcap.writer import CompressionType
+
     key = "none" if name in (None, "", False) else str(name).lower()
     table = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
     if key not in table:
@@ -194,6 +197,8 @@ class McapSink:
         self.flush_interval_s = flush_interval_s
         self._meta_payload = _metadata_dict(self.metadata)  # fail before creating the file
         self._file = open(self.path, "wb")
+        from mcap.writer import Writer
+
         self._writer = Writer(self._file, chunk_size=int(chunk_size), compression=ctype)
         self._writer.start(profile=PROFILE, library="spiralwatch io_mcap (mcap-python)")
         self._schemas: dict[str, tuple[str, dict]] = {}  # topic -> (name, schema) registered, not yet used
