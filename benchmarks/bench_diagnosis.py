@@ -42,6 +42,11 @@ import tempfile
 import time
 from pathlib import Path
 
+# one BLAS thread before numpy is imported (as the command line does): the in-process stages
+# below otherwise time a multi-threaded OpenBLAS fighting the other processes on a shared machine
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
@@ -367,49 +372,64 @@ SURVEY_EVENTS = [(30, "brushes_in"), (150, "brushes_out"), (315, "brushes_in"), 
                  (545, "brushes_in"), (580, "brushes_out")]
 
 
-def _timed(cmd, repeat, pycache=None):
-    """Best-of-``repeat`` wall and the CPU (user + system) of that run of a child process, s.
+def _run_child(cmd, env, cwd=None):
+    """Wall and CPU (user + system) of one child process, s."""
+    import resource
+    import subprocess
 
-    ``pycache``: a directory for Python's bytecode cache (PYTHONPYCACHEPREFIX, written): the
+    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, cwd=cwd)
+    wall = time.perf_counter() - t0
+    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return wall, (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
+
+
+def _timed(cmds, repeat, pycache=None):
+    """Best-of-``repeat`` (wall, CPU of that run) of each child process of ``cmds``, s.
+
+    ``cmds``: (argv, cwd) pairs, run in turn ``repeat`` times (interleaved: a load that
+    changes during the runs affects them alike). ``pycache``: a directory for Python's
+    bytecode cache (PYTHONPYCACHEPREFIX, written; one subdirectory per command): the
     project's modules are then compiled once, in a first run not counted, as an installed
     package runs; None keeps the caller's setting (with PYTHONDONTWRITEBYTECODE=1 and no
     __pycache__ in the source tree every run compiles them from source).
     """
-    import resource
-    import subprocess
-
-    best = None
-    env = dict(os.environ, CI="true", OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
+    envs = []
+    for i, _ in enumerate(cmds):
+        env = dict(os.environ, CI="true", OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
+        if pycache is not None:
+            env.pop("PYTHONDONTWRITEBYTECODE", None)
+            env["PYTHONPYCACHEPREFIX"] = str(Path(pycache) / str(i))
+        envs.append(env)
     if pycache is not None:
-        env.pop("PYTHONDONTWRITEBYTECODE", None)
-        env["PYTHONPYCACHEPREFIX"] = str(pycache)
-        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+        for (cmd, cwd), env in zip(cmds, envs):
+            _run_child(cmd, env, cwd)
+    best = [None] * len(cmds)
     for _ in range(repeat):
-        r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
-        t0 = time.perf_counter()
-        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
-        wall = time.perf_counter() - t0
-        r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
-        cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
-        if best is None or wall < best[0]:
-            best = (wall, cpu)
+        for i, ((cmd, cwd), env) in enumerate(zip(cmds, envs)):
+            r = _run_child(cmd, env, cwd)
+            if best[i] is None or r[0] < best[i][0]:
+                best[i] = r
     return best
 
 
-# what `spiralwatch diagnose` imports before it computes anything: the command line with its
-# plugins, then the reader, the diagnosis, the summary's and the limit-circle fit's modules
-_IMPORTS = ("import monitor.cli as c; c._load_plugins(); import monitor.io.csvfile, monitor.diagnosis.diagnosis, "
-            "monitor.diagnosis.observe, monitor.diagnosis.limitfit, monitor.tracking.batch, model.stability, "
-            "model.campbell, scipy.optimize")
+# what `spiralwatch diagnose` imports before it computes anything: the command line with the
+# diagnose plugin, then the MCAP reader, the diagnosis, the summary's and the limit-circle fit's modules
+_IMPORTS = ("import monitor.cli as c; c._load_plugins('diagnose'); import monitor.io.mcapfile, "
+            "monitor.diagnosis.diagnosis, monitor.diagnosis.observe, monitor.diagnosis.limitfit, "
+            "monitor.tracking.batch, model.stability, model.campbell, scipy.optimize")
 
 
-def speed(repeat=3):
+def speed(repeat=3, baseline=None):
     """Wall and CPU of ``spiralwatch diagnose`` on recordings of three speed segments.
 
     Recordings: the shipped speed survey (if present) and one simulated here (one slip ring,
-    velocity heat input, 3200/3500/3600 rpm). Baseline in the same run: the command line's
+    velocity heat input, 3200/3500/3600 rpm). Baselines in the same run: the command line's
     start-up alone (``spiralwatch --help``: Python, numpy, scipy, the model imports), so the
-    ratio shows how much the diagnosis adds to it. Also the in-process stages (read,
+    ratio shows how much the diagnosis adds to it, and with ``baseline`` (the Python of
+    another checkout's environment, e.g. main's ``.venv/bin/python``) the same command of
+    that checkout, interleaved with this one's runs. Also the in-process stages (read,
     observations, diagnose without and with the winner summary) of one run.
     """
     if "tg450" not in model.available_machines():
@@ -421,21 +441,24 @@ def speed(repeat=3):
         recs.append(("recordings/speed_survey.mcap", shipped))
     tmp = Path(tempfile.mkdtemp(prefix="bench_diag_"))
     (tmp / "survey.toml").write_text(tg450_scenario(SURVEY_SCHEDULE, SURVEY_EVENTS))
-    _timed(exe + ["simulate", str(tmp / "survey.toml"), "-o", str(tmp / "survey.mcap")], 1)
+    _timed([(exe + ["simulate", str(tmp / "survey.toml"), "-o", str(tmp / "survey.mcap")], ROOT)], 1)
     recs.append(("simulated 3-speed, one slip ring", tmp / "survey.mcap"))
-    base = _timed(exe + ["--help"], repeat)
-    imports = _timed([sys.executable, "-c", _IMPORTS], repeat)
+    base, imports = _timed([(exe + ["--help"], ROOT), ([sys.executable, "-c", _IMPORTS], ROOT)], repeat)
     rows = []
     from monitor.diagnosis.observe import observations_from_recording
     from monitor.io.csvfile import read_any
 
     system = model.load_machine("tg450")
     for name, path in recs:
-        wall, cpu = _timed(exe + ["diagnose", str(path), "--machine", "tg450", "--json"], repeat)
-        wall_c, cpu_c = _timed(exe + ["diagnose", str(path), "--machine", "tg450", "--json"], repeat,
-                               pycache=tmp / "pycache")
+        args = ["-m", "monitor.cli", "diagnose", str(path), "--machine", "tg450", "--json"]
+        # the baseline runs in an empty directory: ``python -m`` puts the working directory first on
+        # sys.path, which would import this checkout's modules instead of its own
+        cmds = [([sys.executable] + args, ROOT)] + ([([str(baseline)] + args, tmp)] if baseline else [])
+        timed = _timed(cmds, repeat)
+        cached = _timed(cmds, repeat, pycache=tmp / f"pycache{len(rows)}")
+        (wall, cpu), (wall_c, cpu_c) = timed[0], cached[0]
         t0 = time.perf_counter()
-        rec = read_any(path)
+        rec = read_any(path, frame=False)
         t1 = time.perf_counter()
         obs, _rows, _ = observations_from_recording(rec)
         t2 = time.perf_counter()
@@ -443,12 +466,16 @@ def speed(repeat=3):
         t3 = time.perf_counter()
         d = diagnose(system, obs)
         t4 = time.perf_counter()
-        rows.append({"recording": name, "wall_s": wall, "cpu_s": cpu, "ratio_to_startup": wall / base[0],
-                     "wall_bytecode_cached_s": wall_c, "cpu_bytecode_cached_s": cpu_c,
-                     "read_s": t1 - t0, "observe_s": t2 - t1, "diagnose_s": t3 - t2, "diagnose_summary_s": t4 - t3,
-                     "answer": None if d.answer is None else f"{d.answer[0]} / {d.answer[1]}"})
+        row = {"recording": name, "wall_s": wall, "cpu_s": cpu, "ratio_to_startup": wall / base[0],
+               "wall_bytecode_cached_s": wall_c, "cpu_bytecode_cached_s": cpu_c,
+               "read_s": t1 - t0, "observe_s": t2 - t1, "diagnose_s": t3 - t2, "diagnose_summary_s": t4 - t3,
+               "answer": None if d.answer is None else f"{d.answer[0]} / {d.answer[1]}"}
+        if baseline:
+            row.update(baseline_wall_s=timed[1][0], baseline_cpu_s=timed[1][1], baseline_wall_bytecode_cached_s=
+                       cached[1][0], baseline_cpu_bytecode_cached_s=cached[1][1])
+        rows.append(row)
     return {"startup_wall_s": base[0], "startup_cpu_s": base[1], "imports_wall_s": imports[0], "imports_cpu_s": imports[1],
-            "repeat": repeat, "rows": rows, "target_wall_s": 2.0}
+            "repeat": repeat, "rows": rows, "target_wall_s": 2.0, "baseline": str(baseline) if baseline else None}
 
 
 def _print_speed(sp):
@@ -467,6 +494,16 @@ def _print_speed(sp):
     for r in sp["rows"]:
         print(f"  {r['recording']}: {r['wall_bytecode_cached_s']:.2f} s wall, {r['cpu_bytecode_cached_s']:.2f} s CPU "
               f"with Python's bytecode cache (as an installed package runs; the table: {env})")
+    if sp.get("baseline"):
+        print(f"against the baseline {sp['baseline']} (the same command of its checkout, runs interleaved):")
+        print("| recording | cache | wall (s) | baseline wall (s) | wall ratio | CPU (s) | baseline CPU (s) | CPU ratio |")
+        print("|---|---|---|---|---|---|---|---|")
+        for r in sp["rows"]:
+            for label, suf in (("none", ""), ("bytecode", "_bytecode_cached")):
+                w, bw = r[f"wall{suf}_s"], r[f"baseline_wall{suf}_s"]
+                c, bc = r[f"cpu{suf}_s"], r[f"baseline_cpu{suf}_s"]
+                print(f"| {r['recording']} | {label} | {w:.2f} | {bw:.2f} | {w / bw:.2f} | {c:.2f} | {bc:.2f} | "
+                      f"{c / bc:.2f} |")
 
 
 def main(argv=None):
@@ -478,8 +515,11 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--no-speed", action="store_true", help="skip the diagnose timing on 3-speed recordings")
     ap.add_argument("--repeat", type=int, default=3, help="timing runs per recording (best is reported)")
+    ap.add_argument("--baseline", metavar="PYTHON", type=Path,
+                    help="also time diagnose with this interpreter (another checkout's environment, e.g. "
+                         "/work/main/.venv/bin/python), interleaved, and print the ratios")
     a = ap.parse_args(argv)
-    sp = None if a.no_speed else speed(a.repeat)
+    sp = None if a.no_speed else speed(a.repeat, a.baseline)
     if a.cases <= 0:  # the timing alone
         if sp is not None and not a.json:
             _print_speed(sp)
@@ -512,6 +552,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ.setdefault(var, "1")
     raise SystemExit(main())
