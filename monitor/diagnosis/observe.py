@@ -196,6 +196,11 @@ def _saturation_within(ts, Zs, fit, *, n_sigma=5.0):
     Zf = np.where(ok, Zs, 0.0)
     z_mean = Zf.sum(0) / nj
     keep = ok.T.ravel()  # (probe, sample) order
+    # the real vector: per probe the real parts of its residuals, then their imaginary parts
+    counts = ok.sum(0)
+    first = np.repeat(np.cumsum(counts) - counts, counts)  # start of each residual's probe
+    pos_re = np.arange(int(counts.sum())) + first
+    pos_im = pos_re + np.repeat(counts, counts)
 
     def resid(x):
         lam0, beta = complex(x[0], x[1]) / ts_scale, complex(x[2], x[3]) / ts_scale**2
@@ -207,11 +212,9 @@ def _saturation_within(ts, Zs, fit, *, n_sigma=5.0):
             den = np.sum(np.abs(dg) ** 2, axis=0)
             b = np.sum(np.conj(dg) * dz, axis=0) / np.where(den > 0, den, np.inf)
             r = ((dz - b * dg) / sig).T.ravel()[keep]
-        # real and imaginary parts per probe, as the residual vector of one probe after another
-        counts = ok.sum(0)
-        parts = np.split(r, np.cumsum(counts)[:-1])
-        r = np.concatenate([np.concatenate([q.real, q.imag]) for q in parts])
-        return np.where(np.isfinite(r), r, 1e6)
+        out = np.empty(2 * r.size)
+        out[pos_re], out[pos_im] = r.real, r.imag
+        return np.where(np.isfinite(out), out, 1e6)
 
     x0 = np.array([fit.alpha_per_s * ts_scale, fit.omega_rad_s * ts_scale, 0.0, 0.0])
     try:
