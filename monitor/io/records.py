@@ -158,47 +158,10 @@ class ReadReport:
                 "lost": self.lost, "unit": self.unit}
 
 
-def _sorted_columns(rows):
-    """The six columns (t float array, probe list, A, phi, speed float arrays, quality list) of
-    sample tuples, sorted by time (stable: ties keep their order)."""
-    rows = list(rows)
-    cols = list(zip(*rows)) if rows else [()] * 6
-    t = np.asarray(cols[0], dtype=float)
-    out = [t, list(cols[1]), np.asarray(cols[2], dtype=float), np.asarray(cols[3], dtype=float),
-           np.asarray(cols[4], dtype=float), list(cols[5])]
-    if t.size > 1 and not bool(np.all(t[1:] >= t[:-1])):  # as DataFrame.sort_values(kind="stable")
-        order = np.argsort(t, kind="stable")
-        out = [c[order] if isinstance(c, np.ndarray) else [c[i] for i in order] for c in out]
-    return out
-
-
 def samples_frame(rows):
     """pandas DataFrame with :data:`SAMPLE_COLUMNS` from tuples (t, probe, A, phi, speed,
     quality), sorted by time (stable: ties keep their order)."""
-    rows = list(rows)
-    cols = list(zip(*rows)) if rows else [()] * 6
-    return _frame(np.asarray(cols[0], dtype=float), list(cols[1]), np.asarray(cols[2], dtype=float),
-                  np.asarray(cols[3], dtype=float), np.asarray(cols[4], dtype=float), list(cols[5]))
-
-
-def _frame(t, probe, a, phi, speed, quality):
-    import pandas as pd  # here: the readers' frame=False path (the diagnosis) does without pandas
-
-    dtype = pd.Series(["x"]).dtype  # object (pandas 2) or str (pandas 3)
-    df = pd.DataFrame(
-        {
-            "t_s": t,
-            "probe": pd.Series(probe, dtype=dtype),
-            "amplitude_um_pp": a,
-            "phase_lag_deg": phi,
-            "speed_rpm": speed,
-            "quality": pd.Series(quality, dtype=dtype),
-        },
-        columns=list(SAMPLE_COLUMNS),
-    )
-    if len(df) > 1 and not df["t_s"].is_monotonic_increasing:
-        df = df.sort_values("t_s", kind="stable").reset_index(drop=True)
-    return df
+    return SampleTable.from_rows(rows).to_frame()
 
 
 @dataclass(frozen=True, eq=False)
@@ -221,8 +184,17 @@ class SampleTable:
 
     @classmethod
     def from_rows(cls, rows) -> "SampleTable":
-        """From tuples (t, probe, A, phi, speed, quality), sorted by time (stable)."""
-        t, probe, a, phi, speed, quality = _sorted_columns(rows)
+        """From tuples (t, probe, A, phi, speed, quality), sorted by time (stable: ties keep
+        their order; NaN times last, as pandas sorts)."""
+        rows = list(rows)
+        cols = list(zip(*rows)) if rows else [()] * 6
+        t = np.asarray(cols[0], dtype=float)
+        out = [t, cols[1], np.asarray(cols[2], dtype=float), np.asarray(cols[3], dtype=float),
+               np.asarray(cols[4], dtype=float), cols[5]]
+        if t.size > 1 and not bool(np.all(t[1:] >= t[:-1])):
+            order = np.argsort(t, kind="stable")
+            out = [c[order] if isinstance(c, np.ndarray) else [c[i] for i in order] for c in out]
+        t, probe, a, phi, speed, quality = out
         return cls(t, tuple(probe), a, phi, speed, tuple(quality))
 
     def __len__(self) -> int:
@@ -230,8 +202,13 @@ class SampleTable:
 
     def to_frame(self):
         """The pandas DataFrame of :data:`SAMPLE_COLUMNS`."""
-        return _frame(self.t_s, list(self.probe), self.amplitude_um_pp, self.phase_lag_deg, self.speed_rpm,
-                      list(self.quality))
+        import pandas as pd  # here: the readers' frame=False path (the diagnosis) does without pandas
+
+        dtype = pd.Series(["x"]).dtype  # object (pandas 2) or str (pandas 3)
+        return pd.DataFrame({"t_s": self.t_s, "probe": pd.Series(list(self.probe), dtype=dtype),
+                             "amplitude_um_pp": self.amplitude_um_pp, "phase_lag_deg": self.phase_lag_deg,
+                             "speed_rpm": self.speed_rpm, "quality": pd.Series(list(self.quality), dtype=dtype)},
+                            columns=list(SAMPLE_COLUMNS))
 
 
 @dataclass(frozen=True, eq=False)
