@@ -43,43 +43,50 @@ def _cm(w):
     return np.array([[w.real, -w.imag], [w.imag, w.real]])
 
 
-def transition(x, dt, n):
-    """f(x): the exact state transition over dt (p <- p + phi v, v <- e^(lambda dt) v)."""
+def _lam_scalars(x, dt):
+    """lambda, e^(lambda dt) and phi(lambda, dt) of the state x (the scalars of f and F)."""
     lam = complex(x[-2], x[-1])
-    E = cmath.exp(lam * dt)
-    F1 = _phi1(lam, dt)
-    s = x[: 4 * n].reshape(n, 4)
-    p = s[:, 0] + 1j * s[:, 1]
-    v = s[:, 2] + 1j * s[:, 3]
+    return lam, cmath.exp(lam * dt), _phi1(lam, dt)
+
+
+def _transition(x, dt, n, lam, E, F1):
+    p = x[0 : 4 * n : 4] + 1j * x[1 : 4 * n : 4]
+    v = x[2 : 4 * n : 4] + 1j * x[3 : 4 * n : 4]
     p = p + F1 * v  # p(t + dt) = p + phi(lambda, dt) v
     v = E * v  # v(t + dt) = exp(lambda dt) v
     out = np.empty_like(x)
-    out[: 4 * n] = np.column_stack([p.real, p.imag, v.real, v.imag]).ravel()
+    out[0 : 4 * n : 4] = p.real
+    out[1 : 4 * n : 4] = p.imag
+    out[2 : 4 * n : 4] = v.real
+    out[3 : 4 * n : 4] = v.imag
     out[-2:] = x[-2:]
     return out
 
 
-def transition_jacobian(x, dt, n):
-    """F = df/dx at x (real (4n+2) x (4n+2))."""
-    lam = complex(x[-2], x[-1])
-    E = cmath.exp(lam * dt)
-    F1 = _phi1(lam, dt)
+def _jacobian(x, dt, n, lam, E, F1):
     F2 = _dphi1(lam, dt)  # d phi / d lambda
     m = 4 * n + 2
     F = np.eye(m)
-    s = x[: 4 * n].reshape(n, 4)
-    v = s[:, 2] + 1j * s[:, 3]
+    v = x[2 : 4 * n : 4] + 1j * x[3 : 4 * n : 4]
     dp = v * F2  # d p(t+dt) / d lambda
     dv = v * dt * E  # d v(t+dt) / d lambda
     vals = np.empty((n, 16))  # per probe: the 16 entries of F that are not those of I (_JAC_IDX)
-    vals[:, 0] = vals[:, 1] = F1.real  # dp/dv = phi (a 2 x 2 real block of multiplication)
-    vals[:, 2], vals[:, 3] = -F1.imag, F1.imag
-    vals[:, 4] = vals[:, 5] = E.real  # dv/dv = e^(lambda dt)
-    vals[:, 6], vals[:, 7] = -E.imag, E.imag
+    # dp/dv = phi and dv/dv = e^(lambda dt) (2 x 2 real blocks of multiplication)
+    vals[:, :8] = (F1.real, F1.real, -F1.imag, F1.imag, E.real, E.real, -E.imag, E.imag)
     vals[:, 8], vals[:, 9], vals[:, 10], vals[:, 11] = dp.real, dp.imag, -dp.imag, dp.real  # d/d alpha, d/d omega
     vals[:, 12], vals[:, 13], vals[:, 14], vals[:, 15] = dv.real, dv.imag, -dv.imag, dv.real
     F.flat[_JAC_IDX[n]] = vals.ravel()
     return F
+
+
+def transition(x, dt, n):
+    """f(x): the exact state transition over dt (p <- p + phi v, v <- e^(lambda dt) v)."""
+    return _transition(x, dt, n, *_lam_scalars(x, dt))
+
+
+def transition_jacobian(x, dt, n):
+    """F = df/dx at x (real (4n+2) x (4n+2))."""
+    return _jacobian(x, dt, n, *_lam_scalars(x, dt))
 
 
 class _JacIdx(dict):
@@ -159,6 +166,22 @@ class SpiralEKF(ExtendedKalmanFilter):
         self.predict()
 
 
+try:  # scipy.linalg.inv's own kernel, called without its argument handling (same arithmetic)
+    from scipy.linalg import _batched_linalg
+    from scipy.linalg._basic import _format_emit_errors_warnings
+
+    def _inv_fast(S):
+        """scipy.linalg.inv(S, check_finite=False) of a C-contiguous float64 S: the same call
+        of the same kernel (structure detected, no overwrite), errors and warnings the same."""
+        out, err = _batched_linalg._inv(S, -1, False, False)
+        if err:
+            _format_emit_errors_warnings(err)
+        return out
+except ImportError:  # another scipy: the public function
+    def _inv_fast(S):
+        return _inv(S, check_finite=False)
+
+
 class FastEKF:
     """The same filter as :class:`SpiralEKF` without filterpy's per-call overhead (deep
     copies, scipy's checked inverse, full Q and R matrices): the tracker's hot path. The
@@ -181,25 +204,50 @@ class FastEKF:
 
     def step(self, dt, q_diag):
         """Predict over dt with the diagonal process noise ``q_diag``."""
-        F = transition_jacobian(self.x, dt, self.n)
-        self.x = transition(self.x, dt, self.n)
+        x, n = self.x, self.n
+        sc = _lam_scalars(x, dt)  # F at the prior x, then x = f(x): the scalars are shared
+        F = _jacobian(x, dt, n, *sc)
+        self.x = _transition(x, dt, n, *sc)
         P = F @ self.P @ F.T
         P.flat[:: P.shape[0] + 1] += q_diag  # + Q (diagonal)
         self.P = P
 
     def update(self, z, probes, deltas, r_diag):
         """Update with the bin means z (Re, Im per probe in ``probes``) at t_b + deltas."""
-        H = _H(self.x, probes, deltas)
+        hx, H = _hx_H(self.x, probes, deltas)
         P = self.P
         PHT = P @ H.T
         S = H @ PHT
         S.flat[:: S.shape[0] + 1] += r_diag  # + R (diagonal)
-        K = PHT @ _inv(S, check_finite=False)  # filterpy's inverse (scipy), without its checks
+        K = PHT @ _inv_fast(S)  # filterpy's inverse (scipy), without its checks
         self.S = S
-        self.y = residual(z, _hx(self.x, probes, deltas))
+        self.y = residual(z, hx)
         self.x = self.x + K @ self.y
         I_KH = self._I - K @ H
         self.P = I_KH @ P @ I_KH.T + (K * r_diag) @ K.T
+
+
+def _hx_H(x, probes, deltas):
+    """(h(x), H = dh/dx) together (:func:`_hx`, :func:`_H`: the same values, phi computed once)."""
+    lam = complex(x[-2], x[-1])
+    m = x.size
+    out = np.empty(2 * len(probes))
+    H = np.zeros((2 * len(probes), m))
+    for i, (j, dl) in enumerate(zip(probes, deltas)):
+        k = 4 * j
+        p = complex(x[k], x[k + 1])
+        H[2 * i, k] = H[2 * i + 1, k + 1] = 1.0
+        if dl:
+            v = complex(x[k + 2], x[k + 3])
+            f = _phi1(lam, dl)
+            z = p + f * v
+            H[2 * i, k + 2], H[2 * i, k + 3], H[2 * i + 1, k + 2], H[2 * i + 1, k + 3] = f.real, -f.imag, f.imag, f.real
+            d = v * _dphi1(lam, dl)
+            H[2 * i, m - 2], H[2 * i + 1, m - 2], H[2 * i, m - 1], H[2 * i + 1, m - 1] = d.real, d.imag, -d.imag, d.real
+        else:
+            z = p
+        out[2 * i], out[2 * i + 1] = z.real, z.imag
+    return out, H
 
 
 def _hx(x, probes, deltas):
