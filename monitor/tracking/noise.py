@@ -84,8 +84,10 @@ class NoiseEstimator:
                 a = h2 / (h1 + h2)
                 e = z1 - (a * z0 + (1 - a) * z)
                 self._push(j, (e.real * e.real + e.imag * e.imag) / (1 + a * a + (1 - a) * (1 - a)))
-            last.pop(0)
-        last.append((t, z))
+            last[0] = last[1]
+            last[1] = (t, z)
+        else:
+            last.append((t, z))
 
     def _push(self, j, u):
         n = self._n[j]
@@ -146,9 +148,11 @@ class NoiseEstimator:
 
 
 def _median(a) -> float:
-    """float(np.median(a)) of a finite 1-d array, without np.median's general-axis and NaN
-    handling (the same partition and the same mean of the middle pair: identical values)."""
+    """float(np.median(a)) of a finite 1-d float32 array, without np.median's general-axis
+    and NaN handling: the same order statistics, and the middle pair's mean as np.mean
+    forms it (a float32 sum, halved in float32): identical values."""
     h = a.size // 2
     if a.size % 2:
-        return float(np.partition(a, h)[h : h + 1].mean())
-    return float(np.partition(a, (h - 1, h))[h - 1 : h + 1].mean())
+        return float(np.partition(a, h)[h])
+    q = np.partition(a, (h - 1, h))
+    return float((q[h - 1] + q[h]) / 2)
