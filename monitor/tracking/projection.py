@@ -20,6 +20,8 @@ import numpy as np
 
 __all__ = ["phi", "dphi"]
 
+_sum = np.add.reduce  # ndarray.sum without its Python wrapper (the same reduction)
+
 
 def phi(lam, tau):
     """phi(lambda, tau) = (exp(lambda tau) - 1) / lambda, = tau at lambda = 0 (s)."""
@@ -116,7 +118,8 @@ class _Problem:
         if abs(lam) * self.tmax < 1e-3:
             x = lam * tau
             return tau * (1 + x * (0.5 + x * (1 / 6 + x / 24))), None
-        E = np.exp(np.minimum((lam * tau).real, 600.0) + 1j * (lam * tau).imag)  # no overflow far back
+        lt = lam * tau
+        E = np.exp(np.minimum(lt.real, 600.0) + 1j * lt.imag)  # no overflow far back
         return (E - 1.0) / lam, E
 
     def _dphi(self, lam, f, E):
@@ -140,9 +143,9 @@ class _Problem:
         W, Z = self.W[None], self.Z[None]
         Wf = W * f
         a, r1 = self.a[None], self.r1[None]
-        bq = Wf.sum(1)
-        d = (Wf * f.conj()).real.sum(1)
-        r2 = (Wf.conj() * Z).sum(1)
+        bq = _sum(Wf, 1)
+        d = _sum((Wf * f.conj()).real, 1)
+        r2 = _sum(Wf.conj() * Z, 1)
         if self.X is not None:
             gf = np.einsum("kqn,gkn->gqn", self.XW, f)
             Gi = self.Gi
@@ -155,7 +158,7 @@ class _Problem:
         sdet = np.where(active, det, 1.0)
         p = np.where(active, (d * r1 - bq * r2) / sdet, r1 / np.where(a > 0, a, 1.0))
         v = np.where(active, (a * r2 - bq.conj() * r1) / sdet, 0.0)
-        return np.maximum(self.zz - (p.conj() * r1 + v.conj() * r2).real.sum(1), 0.0)
+        return np.maximum(self.zz - _sum((p.conj() * r1 + v.conj() * r2).real, 1), 0.0)
 
     def solve(self, lam, grad=False):
         """The linear parameters and RSS at lambda; with grad, the Gauss-Newton sums too
@@ -163,10 +166,11 @@ class _Problem:
         W, Z = self.W, self.Z
         f, E = self._phi(lam)
         Wf = W * f
+        fc = f.conj()
         a, r1 = self.a, self.r1
-        bq = Wf.sum(0)
-        d = (Wf * f.conj()).real.sum(0)
-        r2 = (Wf.conj() * Z).sum(0)
+        bq = _sum(Wf, 0)
+        d = _sum((Wf * fc).real, 0)
+        r2 = _sum(Wf.conj() * Z, 0)
         gf = None
         if self.X is not None:
             gf = np.einsum("kqn,kn->qn", self.XW, f)
@@ -179,9 +183,9 @@ class _Problem:
         p = np.where(active, (d * r1 - bq * r2) / sdet, r1 / np.where(a > 0, a, 1.0))
         v = np.where(active, (a * r2 - bq.conj() * r1) / sdet, 0.0)
         # at the LS solution rss = z^H W z - theta^H B^H W z
-        rss = max(self.zz - float((p.conj() * r1 + v.conj() * r2).real.sum()), 0.0)
+        rss = max(self.zz - float(_sum((p.conj() * r1 + v.conj() * r2).real, None)), 0.0)
         out = {"lam": lam, "p": p, "v": v, "f": f, "rss": rss, "a": a, "bq": bq, "d": d, "det": sdet, "active": active,
-               "_E": E, "_gf": gf}
+               "_E": E, "_gf": gf, "_fc": fc}
         return self.add_grad(out) if grad else out
 
     def add_grad(self, s):
@@ -191,11 +195,12 @@ class _Problem:
         gf = s["_gf"]
         df = self._dphi(lam, f, s["_E"])
         Wdf = W * df
-        u1 = Wdf.sum(0)  # sum w dphi
-        u2 = (Wdf * f.conj()).sum(0)  # sum w conj(phi) dphi
-        u3 = (Wdf.conj() * Z).sum(0)  # sum w conj(dphi) z
-        u4 = (Wdf.conj() * f).sum(0)  # sum w conj(dphi) phi
-        u5 = (Wdf * df.conj()).real.sum(0)  # sum w |dphi|^2
+        Wdfc = Wdf.conj()
+        u1 = _sum(Wdf, 0)  # sum w dphi
+        u2 = _sum(Wdf * s["_fc"], 0)  # sum w conj(phi) dphi
+        u3 = _sum(Wdfc * Z, 0)  # sum w conj(dphi) z
+        u4 = _sum(Wdfc * f, 0)  # sum w conj(dphi) phi
+        u5 = _sum((Wdf * df.conj()).real, 0)  # sum w |dphi|^2
         if self.X is not None:
             gd = np.einsum("kqn,kn->qn", self.XW, df)
             u1 = u1 - self._cross(self.g1, gd)
@@ -204,10 +209,10 @@ class _Problem:
             u4 = u4 - self._cross(gd, gf)
             u5 = u5 - self._cross(gd, gd).real
         s1, s2 = v * u1, v * u2  # B^H W D with D = v dphi
-        num = complex(np.where(active, v.conj() * (u3 - p * u1.conj() - v * u4), 0.0).sum())
+        num = complex(_sum(np.where(active, v.conj() * (u3 - p * u1.conj() - v * u4), 0.0), None))
         mdd = np.where(active, np.abs(v) ** 2 * u5, 0.0)
         q = np.where(active, (d * np.abs(s1) ** 2 + a * np.abs(s2) ** 2 - 2 * (s1.conj() * bq * s2).real) / sdet, 0.0)
-        s.update(s1=s1, s2=s2, num=num, mll=float(mdd.sum()), den=float((mdd - q).sum()), df=df)
+        s.update(s1=s1, s2=s2, num=num, mll=float(_sum(mdd, None)), den=float(_sum(mdd - q, None)), df=df)
         return s
 
 
