@@ -56,16 +56,29 @@ class ChangeDetector:
             v = self._thr[k] = float(_chi2.isf(self.p, 2 * k))
         return v
 
+    def _thresholds(self, n: int):
+        """threshold(k) for k = 0..n as an array (1 at k = 0, never used)."""
+        a = self._thr.get(("array", n))
+        if a is None:
+            a = self._thr[("array", n)] = np.array([1.0] + [self.threshold(k) for k in range(1, n + 1)])
+        return a
+
     def push(self, e: dict):
         """One bin's whitened innovations {probe: complex}."""
-        self.push_arrays(np.fromiter(e.keys(), int, len(e)), np.fromiter(e.values(), complex, len(e)))
+        js = sorted(e)
+        self.push_arrays(np.array(js, int), np.array([e[j] for j in js], complex))
 
     def push_arrays(self, probes, e):
-        """The same as :meth:`push` with the probes (int array, distinct) and their values."""
-        self.S *= _BETA[:, None]
-        self.V *= _BETA2
-        self.S[:, probes] += e[None, :]
-        self.V[:, probes] += 1.0
+        """The same as :meth:`push` with the probes (int array, increasing) and their values."""
+        S, V = self.S, self.V
+        S *= _BETA[:, None]
+        V *= _BETA2
+        if len(probes) == S.shape[1]:  # every probe, in order: the same additions without an index
+            S += e[None, :]
+            V += 1.0
+        else:
+            S[:, probes] += e[None, :]
+            V[:, probes] += 1.0
         self.rows += 1
 
     def test(self):
@@ -75,17 +88,16 @@ class ChangeDetector:
         longer than twice that (a longer one holds the same values as the shorter)."""
         if self.rows < 5:
             return False, None
-        ok = self.V > 1e-12
+        V = self.V
+        ok = V > 1e-12
         S = self.S
         with np.errstate(divide="ignore", invalid="ignore"):
-            T = np.where(ok, (S.real * S.real + S.imag * S.imag) / np.where(ok, self.V, 1.0), 0.0).sum(1)
-        k = ok.sum(1)
+            T = np.add.reduce(np.where(ok, (S.real * S.real + S.imag * S.imag) / np.where(ok, V, 1.0), 0.0), 1)
+        k = np.add.reduce(ok, 1)
         use = (_SCALES <= 2 * self.rows) & (k > 0)
         if not use.any():
             return False, None
-        r = np.zeros(len(SCALES))
-        for i in np.flatnonzero(use):
-            r[i] = T[i] / self.threshold(int(k[i]))
+        r = np.where(use, T / self._thresholds(V.shape[1])[k], 0.0)
         i = int(np.argmax(r))  # the first of equal maxima, as the scan from short scales
         if not r[i] > 1.0:
             return False, None
