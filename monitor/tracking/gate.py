@@ -101,8 +101,21 @@ class Gate:
     def check(self, j, t, z, zc, spd):
         """Gate sample z of probe j at t (zc: z less the speed term, as the filter sees it).
         True when it is data (the caller bins it), False when it is held back."""
-        bad = self.d2(j, t, zc) > self.thr
-        self._quality(j, t, bad)
+        tr = self.tr
+        tau = t - tr.filter.t_x
+        if tau > 8 * tr._bin_s:
+            bad = self._d2_full(j, tau, zc) > self.thr
+        else:  # d2, inlined (the hot path): the same arithmetic
+            p, v, lam, a, b, d, pvv = self.cache[j]
+            if tau:
+                p = p + _phi1(lam, tau) * v
+                g = pvv * tau * tau
+                a, d = a + g, d + g
+            yr, yi = zc.real - p.real, zc.imag - p.imag
+            bad = (d * yr * yr - 2 * b * yr * yi + a * yi * yi) / (a * d - b * b) > self.thr
+        what = tr._pq.record(j, bad)  # feed the data-quality stage
+        if what is not None:
+            self._quality(j, t, what)
         if bad:
             self._outlier(j, t, z, spd)
             return False
@@ -113,10 +126,10 @@ class Gate:
             self._pending_step_seen(j, t)
         return True
 
-    def _quality(self, j, t, rejected):
-        """Feed the data-quality stage; a probe whose samples are mostly rejected is reported."""
+    def _quality(self, j, t, what):
+        """The data-quality flag of probe j changed (``what`` from ProbeQuality.record): a
+        probe whose samples are mostly rejected is reported."""
         tr = self.tr
-        what = tr._pq.record(j, rejected)
         if what == "bad":
             name = tr._probes[j]
             tr._alarm(t, "data", (name,), f"probe {name}: {100 * tr._pq.frac[j]:.0f} % of its recent samples "
