@@ -20,10 +20,24 @@ from scipy.stats import norm as _norm
 from .ekf import _complex_cov
 from .quality import speed_moves
 from .checkpoint import copy_json
-from .results import Forecast, SpiralEstimate, _fi, _num, _ro, estimate_from_dict
+from .results import Forecast, SpiralEstimate, _fi, _num, _ro, _ro_own, estimate_from_dict
 from .limitcycle import LIMIT_CYCLE
 from .batch import fit_window, lambda_grid, screen
 from .states import CONFIRMED, STEADY, Evidence, PostGap
+
+
+_INDICES = {}
+
+
+def _indices(n):
+    """(ip, iv, il): where p_j, v_j and lambda sit in the complex state (p_1, v_1, ..., lambda)."""
+    v = _INDICES.get(n)
+    if v is None:
+        ip, iv = np.arange(n) * 2, np.arange(n) * 2 + 1
+        ip.setflags(write=False)
+        iv.setflags(write=False)
+        v = _INDICES[n] = (ip, iv, 2 * n)
+    return v
 
 
 def post_gap_test(T, Z, W, lam, cfg, X=None) -> PostGap:
@@ -334,7 +348,9 @@ class Assessor:
         lam = complex(x[-2], x[-1])
         frozen = tr.filter.frozen
         names = tuple(tr._probes[:n])
-        pos = np.array([complex(x[4 * j], x[4 * j + 1]) for j in range(n)])
+        pos = np.empty(n, complex)  # p_j, the components copied
+        pos.real = x[0 : 4 * n : 4]
+        pos.imag = x[1 : 4 * n : 4]
         if tr.regime.spd.active and tr._win.speed and tr._win.speed[-1][0]:
             w_now = tr._win.speed[-1][1]  # the filter carries the vector at the reference speed
             pos = pos + np.array([tr.regime.spd.correction(j, w_now) for j in range(n)])
@@ -392,7 +408,7 @@ class Assessor:
             growth = "unknown"
         # complex covariance of u = (p_1, v_1, ..., lambda) from the real P, then the delta method
         C = (P[0::2, 0::2] + P[1::2, 1::2]) + 1j * (P[1::2, 0::2] - P[0::2, 1::2])
-        ip, iv, il = np.arange(n) * 2, np.arange(n) * 2 + 1, 2 * n
+        ip, iv, il = _indices(n)
         v = x[2 : 4 * n : 4] + 1j * x[3 : 4 * n : 4]
         rot = v / lam
         g_v, g_l = 1 / lam, -v / lam**2
@@ -414,9 +430,10 @@ class Assessor:
             t=tr.filter.t_x, state=tr._sm.state, direction=tr._sm.direction,
             direction_probability=0.5 * math.erfc(-z_w / math.sqrt(2.0)), omega_rad_s=om, omega_std=sd_w, period_s=per,
             period_interval_s=per_iv, alpha_per_s=al, alpha_std=sd_a, growth_per_turn=gpt, growth=growth,
-            probes=names, position_um=_ro(pos), centre_um=_ro(cen), centre_std_um=_ro(cstd), rotating_um=_ro(rot),
-            rotating_std_um=_ro(rstd), b_um=_ro(rot * shift), b_std_um=_ro(rstd * abs(shift)), t0=onset,
-            turned_rad=turned, z_omega=z_w, rotating_chi2=chi, misfit_ratio=tr.regime.reg["misfit"], noise_um=_ro(noise),
+            probes=names, position_um=_ro_own(pos), centre_um=_ro_own(cen), centre_std_um=_ro_own(cstd),
+            rotating_um=_ro_own(rot), rotating_std_um=_ro_own(rstd), b_um=_ro_own(rot * shift),
+            b_std_um=_ro_own(rstd * abs(shift)), t0=onset, turned_rad=turned, z_omega=z_w, rotating_chi2=chi,
+            misfit_ratio=tr.regime.reg["misfit"], noise_um=_ro_own(noise),
             segment=tr._seg["id"], speed_rpm=tr._seg["speed_rpm"], n_samples=self.snap["samples"],
             n_outliers=self.snap["outliers"], n_rejected=self.snap["rejected"], forecast=fc, gap_s=gap_s,
             **self._limit_cycle_fields(growth, n))

@@ -129,7 +129,8 @@ def _real_cov(C):
 
 def _complex_cov(P, ia, ib):
     """E[du_a conj(du_b)] of two complex state components whose real parts sit at ia, ib."""
-    return complex(P[ia, ib] + P[ia + 1, ib + 1], P[ia + 1, ib] - P[ia, ib + 1])
+    it = P.item  # Python floats: the same sums as of numpy's scalars
+    return complex(it(ia, ib) + it(ia + 1, ib + 1), it(ia + 1, ib) - it(ia, ib + 1))
 
 
 def _psd(P):

@@ -20,6 +20,13 @@ def _ro(a):
     return a
 
 
+def _ro_own(a):
+    """Read-only, without the copy of :func:`_ro`: for an array just made by the caller
+    and held by nobody else."""
+    a.setflags(write=False)
+    return a
+
+
 def _cx(a):
     return [[_num(float(np.real(x))), _num(float(np.imag(x)))] for x in a]
 
