@@ -21,6 +21,7 @@ def _state(rng, n):
 
 
 @pytest.mark.parametrize("n", [1, 3, 8])
+@pytest.mark.filterwarnings("error::scipy.linalg.LinAlgWarning")
 def test_fast_ekf_equals_filterpy(n):
     """30 predicts and updates (random probes, offsets in the bin, process noise) give the
     same x, P, y and S to 1e-12."""
@@ -32,6 +33,8 @@ def test_fast_ekf_equals_filterpy(n):
     for _ in range(30):
         dt = float(rng.uniform(1, 60))
         q = np.abs(rng.normal(0, 1e-3, x.size))
+        q[-2:] *= 1e-6  # lambda's random walk as small as the tracker's (it runs none): a walk of 1e-3
+        # (1/s)^2 per step drove alpha to 0.04 /s, e^(alpha dt) ~ 10 per step, S to 1e17 (rcond 1e-18)
         ref.step(dt, np.diag(q))
         fast.step(dt, q)
         probes = sorted(rng.choice(n, size=int(rng.integers(1, n + 1)), replace=False).tolist())
