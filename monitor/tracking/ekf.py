@@ -178,7 +178,11 @@ try:  # scipy.linalg.inv's own kernel, called without its argument handling (sam
         if err:
             _format_emit_errors_warnings(err)
         return out
-except ImportError:  # another scipy: the public function
+
+    if not np.array_equal(_inv_fast(np.array([[2.0, 1.0], [1.0, 3.0]])),
+                          _inv(np.array([[2.0, 1.0], [1.0, 3.0]]), check_finite=False)):
+        raise ImportError("scipy's inverse kernel is not the one scipy.linalg.inv calls")
+except (ImportError, AttributeError, TypeError, ValueError):  # another scipy: the public function
     def _inv_fast(S):
         return _inv(S, check_finite=False)
 
