@@ -103,17 +103,25 @@ class Filter:
 
     # ------------------------------------------------------------------ dropouts and probes
 
-    def gap_threshold(self):
-        """A dropout: no sample at all for longer than a sixteenth of the period (of the
-        shortest period while none is estimated), at least 5 typical sample intervals and
-        4 bins. It raises a ``gap`` alarm; the regime restarts only after a dropout longer
-        than the longest configured period."""
+    def gap_threshold(self, per=None):
+        """A dropout: no sample at all for longer than a sixteenth of the shortest configured
+        period (of ``per``, s, if given), at least 5 typical sample intervals and 4 bins.
+        Every dropout is kept in the regime (``reg["gaps"]``): a rotation is never counted as
+        seen across one. A ``gap`` alarm is raised only for dropouts longer than the
+        threshold at the regime's estimated period (:meth:`alarm_threshold`); the regime
+        restarts only after a dropout longer than the longest configured period."""
+        tr = self.tr
+        return max((tr.config.min_period_s if per is None else per) / 16, 5 * (self.dt_typ or 0.0), 4 * tr._bin_s)
+
+    def alarm_threshold(self):
+        """:meth:`gap_threshold` at the period of the moving regime's rotation (within the
+        configured periods; the shortest while none is estimated), s."""
         tr = self.tr
         reg = tr.regime.reg
         per = tr.config.min_period_s
         if reg is not None and reg["moving"] and reg["lam"] is not None and reg["lam"][1] != 0:
             per = min(max(per, 2 * math.pi / abs(reg["lam"][1])), tr.config.max_period_s)
-        return max(per / 16, 5 * (self.dt_typ or 0.0), 4 * tr._bin_s)
+        return self.gap_threshold(per)
 
     def dropout(self, t_prev, t):
         """No sample of any probe from t_prev to t. The filter is time-aware: it predicts
@@ -121,9 +129,15 @@ class Filter:
         linearise), so the data before it are kept and the state holds. Only a dropout
         longer than ``max_period_s`` restarts the regime (from the first bin after it)."""
         tr = self.tr
+        L = t - t_prev
+        if L <= self.alarm_threshold():
+            # short at the regime's slow rotation, yet a fit may later turn faster inside it
+            # (a line oscillation fitted as a fast spiral): kept for the rotation tests only
+            if tr.regime.reg is not None:
+                tr.regime.reg["gaps"] = (tr.regime.reg.get("gaps", []) + [[t_prev, t]])[-16:]
+            return
         if tr._binr.open:
             self.close_bin()
-        L = t - t_prev
         tr._counts["gaps"] += 1
         self.gap = [t_prev, L]
         restart = L > tr.config.max_period_s

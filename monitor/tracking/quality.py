@@ -10,7 +10,8 @@
   lambda = alpha + i omega (THEORY.md section 7). For each probe the fit of its own rows
   with lambda and with conj(lambda) (the same rotation the other way) are compared; a
   likelihood ratio above the chi2 (2 dof) quantile of ``p`` in both directions, that is
-  some probes significantly forward and others significantly backward, is a sign
+  some probes significantly forward and others significantly backward (each also
+  significantly rotating: better than the fit without rotation), is a sign
   convention problem, most often a phase recorded as a lead instead of a lag (or a
   probe whose phase reference or angle is mirrored), not physics.
 """
@@ -18,6 +19,8 @@
 from __future__ import annotations
 
 import math
+
+import numpy as np
 
 from .batch import _Problem
 
@@ -62,7 +65,11 @@ class ProbeQuality:
 
 def opposite_probes(T, Z, W, onset: float, lam: complex, threshold: float, X=None):
     """(forward, backward): the probes whose own rows prefer lambda, resp. conj(lambda),
-    by a likelihood ratio 2 (RSS_other - RSS_own) above ``threshold`` (chi2, 2 dof).
+    by a likelihood ratio 2 (RSS_other - RSS_own) above ``threshold`` (chi2, 2 dof), and
+    prefer it as much to Re(lambda) (the same growth without rotation). Only the rows after
+    the last dropout that could hide 1/8 turn at Im(lambda) are used. Without these rules
+    a probe moving along a line, which neither direction fits, was often called forward or
+    backward on quiet machines (a fit turning round inside a dropout).
 
     T, Z, W are the window's cells (rows x probes, W = n / sigma^2), ``onset`` the
     fitted onset (s) and ``lam`` the fitted lambda with omega != 0 (1/s); ``X`` the speed
@@ -72,14 +79,23 @@ def opposite_probes(T, Z, W, onset: float, lam: complex, threshold: float, X=Non
     if lam.imag == 0:
         return fwd, bwd
     for j in range(Z.shape[1]):
-        if (W[:, j] > 0).sum() < 6:
+        rows = np.flatnonzero(W[:, j] > 0)
+        # a dropout that could hide 1/8 turn: the direction must show in the rows after it
+        # (a fit may turn round inside it, the alias of a motion that reversed there)
+        hole = np.flatnonzero(abs(lam.imag) * np.diff(T[rows, j]) >= math.pi / 4)
+        if hole.size:
+            rows = rows[hole[-1] + 1 :]
+        if rows.size < 6:
             continue
-        pr = _Problem(T[:, j : j + 1], Z[:, j : j + 1], W[:, j : j + 1], onset, X=X)
+        sl = slice(int(rows[0]), None)
+        pr = _Problem(T[sl, j : j + 1], Z[sl, j : j + 1], W[sl, j : j + 1], onset,
+                      X=None if X is None else X[sl])
         r_same = pr.solve(lam)["rss"]
         r_conj = pr.solve(lam.conjugate())["rss"]
-        if 2.0 * (r_conj - r_same) > threshold:
+        r_line = pr.solve(complex(lam.real, 0.0))["rss"]  # the same growth, no rotation
+        if 2.0 * (r_conj - r_same) > threshold and 2.0 * (r_line - r_same) > threshold:
             fwd.append(j)
-        elif 2.0 * (r_same - r_conj) > threshold:
+        elif 2.0 * (r_same - r_conj) > threshold and 2.0 * (r_line - r_conj) > threshold:
             bwd.append(j)
     return fwd, bwd
 
