@@ -277,6 +277,25 @@ def no_spiral_streams(days_scale: float = 1.0) -> list:
     ]
 
 
+QUIET_DEFECTS = ("outliers", "dropouts", "ramps", "load_steps", "thermal", "cycles", "daily", "speed", "outages",
+                 "bad_quality", "offsets", "bursts", "amp_phase_noise")
+
+
+def random_quiet_streams(n: int = 40, seed: int = 20261218, days: float = 2.0) -> list:
+    """``n`` more no-spiral streams of ``days`` each, drawn at random: each defect of
+    :data:`QUIET_DEFECTS` with probability 0.4 (at least one), 1 to 4 probes, logged every
+    5, 10, 15, 30 or 60 s. They found a false "spiral confirmed" (a line motion reversing
+    inside a dropout) that the 8 fixed streams did not."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        f = [d for d in QUIET_DEFECTS if rng.random() < 0.4] or [str(rng.choice(QUIET_DEFECTS))]
+        out.append({"name": f"random {i}: " + ", ".join(f), "days": days, "dt": float(rng.choice([5, 10, 15, 30, 60])),
+                    "probes": int(rng.integers(1, 5)), "seed": 100 + int(rng.integers(10**6)), "defects": f,
+                    "random": True})
+    return out
+
+
 def stream_samples(spec):
     """(samples, events) of a no-spiral stream: every motion is along a fixed line per probe."""
     rng = np.random.default_rng(1000 + spec["seed"])
@@ -390,7 +409,8 @@ def run_stream(spec):
     for a in trk.alarms:
         kinds[a.kind] = kinds.get(a.kind, 0) + 1
     conf = [a for a in trk.alarms if a.kind == "confirmed"]
-    return {"name": spec["name"], "days": spec["days"], "vectors": len(samples), "cpu_s": cpu, "alarms": kinds,
+    return {"name": spec["name"], "days": spec["days"], "random": bool(spec.get("random")),
+            "vectors": len(samples), "cpu_s": cpu, "alarms": kinds,
             "false_confirmed": len(conf), "examples": [a.reason for a in conf[:3]],
             "outliers": trk.counters["outliers"], "steps": trk.counters["steps"],
             "segments": trk.counters["segments"], "rejected": sum(trk.counters["rejected"].values())}
@@ -658,6 +678,7 @@ def issue12(opts):
     streams = no_spiral_streams(opts.days_scale)
     if opts.streams is not None:
         streams = [s for i, s in enumerate(streams) if i in _ids(opts.streams)]
+    streams += random_quiet_streams(opts.random_streams)
     jobs = ([("checkpoint", {"hours": opts.checkpoint_hours})] * (opts.checkpoint_hours > 0)
             + [("runup", r) for r in runup_streams()] * (not opts.no_runups)
             + [("stream", s) for s in streams]
@@ -673,7 +694,8 @@ def issue12(opts):
     best = throughput()
     wall = time.perf_counter() - wall
     gap = sorted([r for k, r in res if k == "gap"], key=lambda r: r["id"])
-    st = [r for k, r in res if k == "stream"]
+    st = [r for k, r in res if k == "stream" and not r["random"]]
+    rq = [r for k, r in res if k == "stream" and r["random"]]
     ru = [r for k, r in res if k == "runup"]
     ck = next((r for k, r in res if k == "checkpoint"), {"bytes": 0, "encode_ms": 0.0, "restore_same": True})
     conf = [r for r in gap if r["confirmed"]]
@@ -685,6 +707,7 @@ def issue12(opts):
     strong = {c["id"]: c for c in build_gap_matrix()}
     bounds = {q: [data_bound_turns(strong[r["id"]], q) for r in big] for q in (0.05, 0.1)}
     quiet_alarms = sum(s["alarms"].get("suspected", 0) + s["alarms"].get("confirmed", 0) for s in st)
+    rq_alarms = {k: sum(s["alarms"].get(k, 0) for s in rq) for k in ("suspected", "confirmed", "data")}
     runup_alarms = sum(r["rotation_alarms"] for r in ru)
     vec = sum(r["vectors"] for r in gap + st + ru)
     cpu = sum(r["cpu_s"] for r in gap + st + ru)
@@ -705,6 +728,9 @@ def issue12(opts):
         (f"alarms on quiet days ({sum(s['days'] for s in st):.0f} d) + before onsets",
          f"{quiet_alarms} + {sum(r['alarms_before_onset'] for r in gap)}", "0",
          quiet_alarms + sum(r["alarms_before_onset"] for r in gap) == 0),
+        (f"random quiet streams ({sum(s['days'] for s in rq):.0f} d): confirmed (suspected, data)",
+         f"{rq_alarms['confirmed']} ({rq_alarms['suspected']}, {rq_alarms['data']})", "0 confirmed",
+         rq_alarms["confirmed"] == 0),
         ("rotation alarms in run-ups/coast-downs/drifts", f"{runup_alarms}", "0", runup_alarms == 0),
         ("throughput, mixed set (best case)", f"{mixed:.0f} ({best['per_s']:.0f}) vectors/s", ">= 20,000", mixed >= 20000),
         (f"checkpoint, 8 probes after {opts.checkpoint_hours:g} h at 1 Hz", f"{ck['bytes'] / 1024:.1f} kB, "
@@ -717,7 +743,7 @@ def issue12(opts):
            "quiet_alarms": quiet_alarms, "runup_alarms": runup_alarms, "mixed_vectors_per_s": mixed,
            "best_vectors_per_s": best["per_s"],
            "delay_bound_turns": {f"{q:g}": {"median": _pct(b, 50), "p95": _pct(b, 95)} for q, b in bounds.items()},
-           "checkpoint": ck, "streams": st, "runups": ru, "per_case": gap,
+           "checkpoint": ck, "streams": st, "random_streams": rq, "runups": ru, "per_case": gap,
            "targets": {name: {"value": v, "pass": bool(p)} for name, v, _, p in rows}}
     if opts.save:
         Path(opts.save).write_text(json.dumps(out, default=float))
@@ -742,6 +768,9 @@ def issue12(opts):
     for s in st:
         print(f"  quiet '{s['name']}': {s['days']:.1f} d, alarms {s['alarms']}, "
               f"{s['vectors'] / max(s['cpu_s'], 1e-9):.0f} vectors/s")
+    for s in rq:
+        if any(s["alarms"].get(k) for k in ("suspected", "confirmed", "data")):
+            print(f"  quiet '{s['name']}': alarms {s['alarms']} {s['examples'][:1]}")
     print(f"  missed: {missed}; slowest: " + ", ".join(
         f"#{r['id']} {r['delay_turns']:.2f}" for r in sorted(big, key=lambda r: -r["delay_turns"])[:5]))
     return 0 if all(p for *_, p in rows) else 1
@@ -783,6 +812,8 @@ def main(argv=None):
     ap.add_argument("--streams", type=str, default=None,
                     help="issue12: run only these quiet streams, by index 0-7 (\"7\"; \"none\": no stream)")
     ap.add_argument("--no-runups", action="store_true", help="issue12: skip the speed-change streams")
+    ap.add_argument("--random-streams", type=int, default=40,
+                    help="issue12: this many more quiet streams of 2 days, drawn at random (0: none; default 40)")
     opts = ap.parse_args(argv)
     if opts.suite == "issue12" and not opts.list:
         return issue12(opts)
