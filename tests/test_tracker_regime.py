@@ -113,7 +113,10 @@ def test_change_test_names_a_probe_turning_the_other_way_once_per_segment():
     alarms = []
     probes = ["X", "Y", "Z"]
     ct = ChangeTest(cfg, _chi2_isf, lambda *a: alarms.append(a), probes)
-    ct.check_directions(fit, T, Z, W, None, t_last=1790.0, t_alarm=1790.0)
+    # no significant rotation in the refit (z below the suspicion level): no direction test
+    ct.check_directions(fit, T, Z, W, None, t_last=1790.0, t_alarm=1790.0, z=0.99 * cfg.k_suspect)
+    assert alarms == [] and not ct.flags.get("directions")
+    ct.check_directions(fit, T, Z, W, None, t_last=1790.0, t_alarm=1790.0, z=cfg.k_suspect)
     assert len(alarms) == 1
     t_a, kind, names, reason = alarms[0]
     assert (t_a, kind, set(names)) == (1790.0, "data", {"X", "Y", "Z"})

@@ -160,18 +160,20 @@ class ChangeTest:
             return None
         return t_best
 
-    def check_directions(self, fit, T, Z, W, X, t_last, t_alarm):
+    def check_directions(self, fit, T, Z, W, X, t_last, t_alarm, z=math.inf):
         """Probes of one section turning opposite ways (:func:`monitor.tracking.quality.
         opposite_probes`) raise a ``data`` alarm at ``t_alarm``, once per segment.
 
         ``fit`` and (T, Z, W, X) are a moving refit's fit and cells, ``t_last`` the time of
-        the window's last row (s): the test needs 1/8 turn since the fitted onset and a
-        rotation faster than half a turn per ``max_period_s``.
+        the window's last row (s), ``z`` the refit's rotation statistic: the test needs a
+        rotation significant at the suspicion level (z >= ``k_suspect``; probes moving
+        along lines on a quiet machine gave this alarm otherwise), 1/8 turn since the fitted
+        onset and a rotation faster than half a turn per ``max_period_s``.
         """
         cfg = self.config
         om = fit.lam.imag
         if (T.shape[1] < 2 or self.flags.get("directions") or abs(om) < math.pi / cfg.max_period_s
-                or abs(om) * (t_last - fit.onset) < math.pi / 4):
+                or abs(om) * (t_last - fit.onset) < math.pi / 4 or z < cfg.k_suspect):
             return
         same, other = opposite_probes(T, Z, W, fit.onset, fit.lam, self.chi2(cfg.p_suspect, 2), X=X)
         if not (same and other):

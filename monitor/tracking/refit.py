@@ -251,7 +251,7 @@ class RefitScheduler:
         if fit0 is not None:
             reg.update(lam0=[fit0.lam.real, 0.0], onset0=fit0.onset)
         restart_from_fit(flt, reframe(T, Z, W, fit, flt.t_x, X=X), self.config.omega_max)
-        self.change.check_directions(fit, T, Z, W, X, self.win.t[-1], flt.t_x)
+        self.change.check_directions(fit, T, Z, W, X, self.win.t[-1], flt.t_x, z=z)
 
     # ------------------------------------------------------------------ checkpoint
 
