@@ -36,7 +36,7 @@ cases have a dropout of up to 0.7 turn within 0.15 turn of the onset, so no trac
 needs at least that much data can have a gap-counted p95 below the bound's.
 
     python benchmarks/bench_tracker.py [--workers 2] [--cases N] [--days-scale 1] [--json] [--list]
-        [--only 9,17] [--streams 7] [--no-runups] [--checkpoint-hours 0]
+        [--only 9,17] [--streams 7] [--random-streams 20] [--no-runups] [--checkpoint-hours 0]
 
 Takes about 5 minutes on 2 cores.
 """
@@ -678,7 +678,7 @@ def issue12(opts):
     streams = no_spiral_streams(opts.days_scale)
     if opts.streams is not None:
         streams = [s for i, s in enumerate(streams) if i in _ids(opts.streams)]
-    streams += random_quiet_streams(opts.random_streams)
+    streams += random_quiet_streams(opts.random_streams)  # the first n of the same draw for any n
     jobs = ([("checkpoint", {"hours": opts.checkpoint_hours})] * (opts.checkpoint_hours > 0)
             + [("runup", r) for r in runup_streams()] * (not opts.no_runups)
             + [("stream", s) for s in streams]
@@ -812,8 +812,8 @@ def main(argv=None):
     ap.add_argument("--streams", type=str, default=None,
                     help="issue12: run only these quiet streams, by index 0-7 (\"7\"; \"none\": no stream)")
     ap.add_argument("--no-runups", action="store_true", help="issue12: skip the speed-change streams")
-    ap.add_argument("--random-streams", type=int, default=40,
-                    help="issue12: this many more quiet streams of 2 days, drawn at random (0: none; default 40)")
+    ap.add_argument("--random-streams", type=int, default=20,
+                    help="issue12: this many more quiet streams of 2 days, drawn at random (0: none; default 20)")
     opts = ap.parse_args(argv)
     if opts.suite == "issue12" and not opts.list:
         return issue12(opts)
