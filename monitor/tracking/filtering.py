@@ -133,8 +133,7 @@ class Filter:
         if L <= self.alarm_threshold():
             # short at the regime's slow rotation, yet a fit may later turn faster inside it
             # (a line oscillation fitted as a fast spiral): kept for the rotation tests only
-            if tr.regime.reg is not None:
-                tr.regime.reg["gaps"] = (tr.regime.reg.get("gaps", []) + [[t_prev, t]])[-16:]
+            tr.regime.add_gap(t_prev, t)
             return
         if tr._binr.open:
             self.close_bin()
@@ -150,9 +149,8 @@ class Filter:
             tr._det.reset()
             self.frozen = True
             tr._win.drop_before(len(tr._win))
-        elif tr.regime.reg is not None:
-            reg = tr.regime.reg
-            reg["gaps"] = (reg.get("gaps", []) + [[t_prev, t]])[-16:]
+        else:
+            tr.regime.add_gap(t_prev, t)
         per = tr.assess._known_period()
         turns = f" = {L / per:.2f} turn" if per else ""
         tr._alarm(t, "gap", tr.assess._probe_names() or tuple(tr._probes),

@@ -159,6 +159,11 @@ class Regimes:
         g = self.reg.get("gaps") if self.reg is not None else None
         return g[-1][1] if g else -math.inf
 
+    def add_gap(self, t_from, t_to):
+        """Keep a dropout from t_from to t_to (s) in the regime (the last 16), if one runs."""
+        if self.reg is not None:
+            self.reg["gaps"] = (self.reg.get("gaps", []) + [[t_from, t_to]])[-16:]
+
     def gap_time(self, t_from, t_to):
         """Dropout time inside [t_from, t_to] in the current regime, s."""
         g = self.reg.get("gaps") if self.reg is not None else None
@@ -230,7 +235,7 @@ class Regime:
     decides after each bin (:meth:`after_bin`) on departures and refits, from the change
     detector's test, the gate's forced departure and a change dated at the last row.
     The names the other stages use are kept here: ``reg``, ``start``, ``trim_window``,
-    ``window_s``, ``regime_bins``, ``last_gap_end``, ``gap_time``, ``new_regime_at``,
+    ``window_s``, ``regime_bins``, ``last_gap_end``, ``add_gap``, ``gap_time``, ``new_regime_at``,
     ``window_arrays``, ``speed_columns`` (the regimes); ``spd``, ``refit_due``, ``refit``
     (the scheduler); ``flags`` (the change test).
 
@@ -257,6 +262,7 @@ class Regime:
         # the names the gate, the filter, the assessment and the tracker call (bound once)
         self.start, self.trim_window, self.window_s = r.start, r.trim_window, r.window_s
         self.regime_bins, self.last_gap_end, self.gap_time = r.regime_bins, r.last_gap_end, r.gap_time
+        self.add_gap = r.add_gap
         self.new_regime_at, self.window_arrays, self.speed_columns = r.new_regime_at, r.window_arrays, r.speed_columns
         self.refit_due, self.refit = s.refit_due, s.refit
 
