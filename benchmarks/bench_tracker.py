@@ -704,8 +704,8 @@ def issue12(opts):
     delays = [r["delay_turns"] for r in big]
     missed = [r["id"] for r in big if not r["confirmed"]]
     net = [r["delay_data_turns"] for r in big]
-    strong = {c["id"]: c for c in build_gap_matrix()}
-    bounds = {q: [data_bound_turns(strong[r["id"]], q) for r in big] for q in (0.05, 0.1)}
+    by_id = {c["id"]: c for c in cases}
+    bounds = {q: [data_bound_turns(by_id[r["id"]], q) for r in big] for q in (0.05, 0.1)}
     quiet_alarms = sum(s["alarms"].get("suspected", 0) + s["alarms"].get("confirmed", 0) for s in st)
     rq_alarms = {k: sum(s["alarms"].get(k, 0) for s in rq) for k in ("suspected", "confirmed", "data")}
     runup_alarms = sum(r["rotation_alarms"] for r in ru)
