@@ -102,17 +102,7 @@ class Gate:
         """Gate sample z of probe j at t (zc: z less the speed term, as the filter sees it).
         True when it is data (the caller bins it), False when it is held back."""
         tr = self.tr
-        tau = t - tr.filter.t_x
-        if tau > 8 * tr._bin_s:
-            bad = self._d2_full(j, tau, zc) > self.thr
-        else:  # d2, inlined (the hot path): the same arithmetic
-            p, v, lam, a, b, d, pvv = self.cache[j]
-            if tau:
-                p = p + _phi1(lam, tau) * v
-                g = pvv * tau * tau
-                a, d = a + g, d + g
-            yr, yi = zc.real - p.real, zc.imag - p.imag
-            bad = (d * yr * yr - 2 * b * yr * yi + a * yi * yi) / (a * d - b * b) > self.thr
+        bad = self.d2(j, t, zc) > self.thr
         what = tr._pq.record(j, bad)  # feed the data-quality stage
         if what is not None:
             self._quality(j, t, what)
