@@ -40,6 +40,81 @@ def _indices(n):
     return v
 
 
+def _rotating_of(x, P, j):
+    """r_j = v_j / lambda and its complex variance (delta method), from the filter's x and P."""
+    m = x.size
+    lam = complex(x[-2], x[-1])
+    if lam == 0:
+        return 0j, math.inf
+    i = 4 * j + 2
+    v = complex(x[i], x[i + 1])
+    g_v, g_l = 1 / lam, -v / lam**2
+    cvv = _complex_cov(P, i, i)
+    cll = _complex_cov(P, m - 2, m - 2)
+    cvl = _complex_cov(P, i, m - 2)
+    var = (abs(g_v) ** 2 * cvv.real + abs(g_l) ** 2 * cll.real + 2 * (g_v * cvl * g_l.conjugate()).real)
+    return v / lam, var
+
+
+def _rotating_chi2(x, P, in_ekf, n):
+    """(sum_j |r_j|^2 / var(r_j) over the probes in the filter, how many)."""
+    chi, k = 0.0, 0
+    for j in range(n):
+        if not in_ekf[j]:
+            continue
+        r, vr = _rotating_of(x, P, j)
+        if vr > 0 and math.isfinite(vr):
+            chi += abs(r) ** 2 / vr
+            k += 1
+    return chi, k
+
+
+def _positions(x, n, corr):
+    """p_j of the state x (the components copied), plus the speed corrections ``corr`` (or None)."""
+    pos = np.empty(n, complex)
+    pos.real = x[0 : 4 * n : 4]
+    pos.imag = x[1 : 4 * n : 4]
+    if corr is not None:
+        pos = pos + np.array(corr)
+    return pos
+
+
+def _frozen_arrays(x, P, n, corr, noise):
+    """The array fields of the estimate of a filter without rotation (lambda not estimated)."""
+    pos = _positions(x, n, corr)
+    nan_c = np.full(n, complex(math.nan, math.nan))
+    cstd = np.array([math.sqrt(max(P[4 * j, 4 * j] + P[4 * j + 1, 4 * j + 1], 0.0)) for j in range(n)])
+    return dict(position_um=_ro(pos), centre_um=_ro(pos), centre_std_um=_ro(cstd),
+                rotating_um=_ro(np.zeros(n, complex)), rotating_std_um=_ro(np.full(n, math.inf)), b_um=_ro(nan_c),
+                b_std_um=_ro(np.full(n, math.inf)), noise_um=_ro(np.array(noise)))
+
+
+def _rotating_arrays(x, P, n, corr, noise, in_ekf, t_x, onset):
+    """The array fields (and the rotating chi2) of the estimate of a filter with rotation: c_j,
+    r_j, b_j and their standard deviations by the delta method."""
+    lam = complex(x[-2], x[-1])
+    pos = _positions(x, n, corr)
+    # complex covariance of u = (p_1, v_1, ..., lambda) from the real P, then the delta method
+    C = (P[0::2, 0::2] + P[1::2, 1::2]) + 1j * (P[1::2, 0::2] - P[0::2, 1::2])
+    ip, iv, il = _indices(n)
+    v = x[2 : 4 * n : 4] + 1j * x[3 : 4 * n : 4]
+    rot = v / lam
+    g_v, g_l = 1 / lam, -v / lam**2
+    cvv, cvl, cll = C[iv, iv].real, C[iv, il], C[il, il].real
+    vr = abs(g_v) ** 2 * cvv + np.abs(g_l) ** 2 * cll + 2 * (g_v * cvl * g_l.conj()).real
+    # c = p - r: var = var p + var r - 2 Re cov(p, r), cov(p, r) = conj(g_v) C_pv + conj(g_l) C_pl
+    cpr = C[ip, iv] * np.conj(g_v) + C[ip, il] * g_l.conj()
+    vc = C[ip, ip].real + vr - 2 * cpr.real
+    rstd = np.sqrt(np.maximum(vr, 0.0))
+    cen = pos - rot
+    cstd = np.sqrt(np.maximum(vc, 0.0))
+    shift = cmath.exp(-lam * (t_x - onset)) if abs(lam * (t_x - onset)) < 700 else 0j
+    return dict(position_um=_ro_own(pos), centre_um=_ro_own(cen), centre_std_um=_ro_own(cstd),
+                rotating_um=_ro_own(rot), rotating_std_um=_ro_own(rstd), b_um=_ro_own(rot * shift),
+                b_std_um=_ro_own(rstd * abs(shift)), noise_um=_ro_own(np.array(noise)),
+                rotating_chi2=_rotating_chi2(x, P, in_ekf, n)[0])
+
+
 def post_gap_test(T, Z, W, lam, cfg, X=None) -> PostGap:
     """The rotation test on rows after a dropout alone: the spiral model (onset at the first
     row; p_j, v_j free, so any piece of a spiral) against the same with omega = 0 (a motion
@@ -98,17 +173,13 @@ class Assessor:
         x = tr.filter.ekf.x
         if tr.filter.frozen:
             return 0.0, 0.0, 0.0, 0
-        lam = complex(x[-2], x[-1])
-        chi, k = 0.0, 0
-        for j in range(tr.filter.ekf.n):
-            if not tr.filter.in_ekf[j]:
-                continue
-            r, vr = self._rotating(j)
-            if vr > 0 and math.isfinite(vr):
-                chi += abs(r) ** 2 / vr
-                k += 1
+        chi, k = _rotating_chi2(x, tr.filter.ekf.P, tr.filter.in_ekf, tr.filter.ekf.n)
+        return tr.regime.reg["z_lr"], chi, self._turned(abs(float(x[-1]))), k
+
+    def _turned(self, om):
+        """The angle (rad) turned at |omega| = ``om`` (rad/s) while there were data since the onset."""
+        tr = self.tr
         on, t = tr.regime.reg["onset"], tr.filter.t_x
-        om = abs(lam.imag)
         # the angle turned while there were data: a rotation is seen, never inferred across a dropout
         turned = om * max(t - on - tr.regime.gap_time(on, t), 0.0)
         # after a dropout that could hide 1/8 turn, the rotation must be seen again on twice the
@@ -116,7 +187,7 @@ class Assessor:
         t_big = self._big_gap_end(om)
         if t_big is not None:
             turned = min(turned, 0.5 * om * (t - t_big))
-        return tr.regime.reg["z_lr"], chi, turned, k
+        return turned
 
     def _big_gap_end(self, om):
         """End (s) of the last dropout after the onset that could hide 1/8 turn at |omega| =
@@ -143,20 +214,7 @@ class Assessor:
 
     def _rotating(self, j):
         """r_j = v_j / lambda and its complex variance (delta method)."""
-        tr = self.tr
-        x, P = tr.filter.ekf.x, tr.filter.ekf.P
-        m = x.size
-        lam = complex(x[-2], x[-1])
-        if lam == 0:
-            return 0j, math.inf
-        i = 4 * j + 2
-        v = complex(x[i], x[i + 1])
-        g_v, g_l = 1 / lam, -v / lam**2
-        cvv = _complex_cov(P, i, i)
-        cll = _complex_cov(P, m - 2, m - 2)
-        cvl = _complex_cov(P, i, m - 2)
-        var = (abs(g_v) ** 2 * cvv.real + abs(g_l) ** 2 * cll.real + 2 * (g_v * cvl * g_l.conjugate()).real)
-        return v / lam, var
+        return _rotating_of(self.tr.filter.ekf.x, self.tr.filter.ekf.P, j)
 
     def _detect(self):
         """Hand the evidence of the last refit to the state machine; raise its alarms."""
@@ -338,6 +396,8 @@ class Assessor:
         return {"limit_cycle_um_pp": _ro(r), "limit_cycle_period_s": lc.turn_s}
 
     def _build_estimate(self):
+        """The estimate now. Its arrays are computed when first read (:meth:`SpiralEstimate.deferred`),
+        from copies of the filter's x and P."""
         tr = self.tr
         if tr.filter.ekf is None or tr._seg is None:
             return None
@@ -348,13 +408,11 @@ class Assessor:
         lam = complex(x[-2], x[-1])
         frozen = tr.filter.frozen
         names = tuple(tr._probes[:n])
-        pos = np.empty(n, complex)  # p_j, the components copied
-        pos.real = x[0 : 4 * n : 4]
-        pos.imag = x[1 : 4 * n : 4]
+        corr = None
         if tr.regime.spd.active and tr._win.speed and tr._win.speed[-1][0]:
             w_now = tr._win.speed[-1][1]  # the filter carries the vector at the reference speed
-            pos = pos + np.array([tr.regime.spd.correction(j, w_now) for j in range(n)])
-        noise = np.array(self.snap_noise[:n] + [math.sqrt(tr._sigma2(j)) for j in range(len(self.snap_noise), n)])
+            corr = [tr.regime.spd.correction(j, w_now) for j in range(n)]
+        noise = self.snap_noise[:n] + [math.sqrt(tr._sigma2(j)) for j in range(len(self.snap_noise), n)]
         onset = tr.regime.reg["onset"] if tr.regime.reg is not None else tr.filter.t_x
         gap_s = float(tr.filter.gap[1]) if tr.filter.gap is not None else 0.0
         if (frozen or lam == 0) and self.held is not None and tr._sm.state != STEADY:
@@ -362,23 +420,21 @@ class Assessor:
             # longest period, a step, a new regime): the rotation holds at its last estimate
             h = self.held
             return replace(h, t=tr.filter.t_x, state=tr._sm.state, direction=tr._sm.direction, probes=names,
-                           position_um=_ro(pos), noise_um=_ro(noise), segment=tr._seg["id"],
-                           speed_rpm=tr._seg["speed_rpm"], n_samples=self.snap["samples"],
+                           position_um=_ro(_positions(x, n, corr)), noise_um=_ro(np.array(noise)),
+                           segment=tr._seg["id"], speed_rpm=tr._seg["speed_rpm"], n_samples=self.snap["samples"],
                            n_outliers=self.snap["outliers"], n_rejected=self.snap["rejected"], gap_s=gap_s)
+        x, P = x.copy(), P.copy()  # what the deferred arrays are computed from
+        common = dict(t=tr.filter.t_x, state=tr._sm.state, direction=tr._sm.direction, probes=names, t0=onset,
+                      misfit_ratio=tr.regime.reg["misfit"], segment=tr._seg["id"], speed_rpm=tr._seg["speed_rpm"],
+                      n_samples=self.snap["samples"], n_outliers=self.snap["outliers"],
+                      n_rejected=self.snap["rejected"], gap_s=gap_s)
         if frozen or lam == 0:
-            nan_c = np.full(n, complex(math.nan, math.nan))
-            cstd = np.array([math.sqrt(max(P[4 * j, 4 * j] + P[4 * j + 1, 4 * j + 1], 0.0)) for j in range(n)])
-            return SpiralEstimate(
-                t=tr.filter.t_x, state=tr._sm.state, direction=tr._sm.direction, direction_probability=math.nan,
-                omega_rad_s=math.nan, omega_std=math.inf,
+            return SpiralEstimate.deferred(
+                lambda: _frozen_arrays(x, P, n, corr, noise),
+                direction_probability=math.nan, omega_rad_s=math.nan, omega_std=math.inf,
                 period_s=math.nan, period_interval_s=(math.nan, math.nan), alpha_per_s=math.nan, alpha_std=math.inf,
-                growth_per_turn=math.nan, growth="none", probes=names, position_um=_ro(pos), centre_um=_ro(pos),
-                centre_std_um=_ro(cstd), rotating_um=_ro(np.zeros(n, complex)),
-                rotating_std_um=_ro(np.full(n, math.inf)), b_um=_ro(nan_c), b_std_um=_ro(np.full(n, math.inf)),
-                t0=onset, turned_rad=0.0, z_omega=0.0, rotating_chi2=0.0, misfit_ratio=tr.regime.reg["misfit"],
-                noise_um=_ro(noise), segment=tr._seg["id"], speed_rpm=tr._seg["speed_rpm"],
-                n_samples=self.snap["samples"], n_outliers=self.snap["outliers"],
-                n_rejected=self.snap["rejected"], forecast=None, gap_s=gap_s)
+                growth_per_turn=math.nan, growth="none", turned_rad=0.0, z_omega=0.0, rotating_chi2=0.0,
+                forecast=None, limit_cycle_um_pp=None, limit_cycle_period_s=math.nan, **common)
         sd_w = math.sqrt(max(P[m - 1, m - 1], 0.0))
         sd_a = math.sqrt(max(P[m - 2, m - 2], 0.0))
         om, al = lam.imag, lam.real
@@ -390,7 +446,7 @@ class Assessor:
         # growth: a sign only once the interval of alpha excludes zero, and never from an alpha
         # held at its search bound (its covariance there says nothing)
         at_bound = al - kg * sd_a <= -cfg.alpha_max or al + kg * sd_a >= cfg.alpha_grow_max
-        z_w, chi, turned, _ = self._stats()
+        z_w, turned = tr.regime.reg["z_lr"], self._turned(abs(om))  # as _stats (the filter is not frozen)
         lc = tr._lc if tr._sm.state == CONFIRMED and tr._lc.growth is not None else None
         if tr._sm.state == STEADY:
             growth = "none"
@@ -406,35 +462,17 @@ class Assessor:
             growth = LIMIT_CYCLE
         else:
             growth = "unknown"
-        # complex covariance of u = (p_1, v_1, ..., lambda) from the real P, then the delta method
-        C = (P[0::2, 0::2] + P[1::2, 1::2]) + 1j * (P[1::2, 0::2] - P[0::2, 1::2])
-        ip, iv, il = _indices(n)
-        v = x[2 : 4 * n : 4] + 1j * x[3 : 4 * n : 4]
-        rot = v / lam
-        g_v, g_l = 1 / lam, -v / lam**2
-        cvv, cvl, cll = C[iv, iv].real, C[iv, il], C[il, il].real
-        vr = abs(g_v) ** 2 * cvv + np.abs(g_l) ** 2 * cll + 2 * (g_v * cvl * g_l.conj()).real
-        # c = p - r: var = var p + var r - 2 Re cov(p, r), cov(p, r) = conj(g_v) C_pv + conj(g_l) C_pl
-        cpr = C[ip, iv] * np.conj(g_v) + C[ip, il] * g_l.conj()
-        vc = C[ip, ip].real + vr - 2 * cpr.real
-        rstd = np.sqrt(np.maximum(vr, 0.0))
-        cen = pos - rot
-        cstd = np.sqrt(np.maximum(vc, 0.0))
-        shift = cmath.exp(-lam * (tr.filter.t_x - onset)) if abs(lam * (tr.filter.t_x - onset)) < 700 else 0j
         fc = None
         f = self.forecast
         if f is not None and tr._sm.state == CONFIRMED:
             fc = Forecast(limit_um_pp=f["limit"], probe=f["probe"], t_s=_fi(f["t_s"]), t_lo_s=_fi(f["t_lo_s"]),
                           t_hi_s=_fi(f["t_hi_s"]), p_within_horizon=f["p"], t_from=f["t_from"], horizon_s=f["horizon"])
-        est = SpiralEstimate(
-            t=tr.filter.t_x, state=tr._sm.state, direction=tr._sm.direction,
-            direction_probability=0.5 * math.erfc(-z_w / math.sqrt(2.0)), omega_rad_s=om, omega_std=sd_w, period_s=per,
-            period_interval_s=per_iv, alpha_per_s=al, alpha_std=sd_a, growth_per_turn=gpt, growth=growth,
-            probes=names, position_um=_ro_own(pos), centre_um=_ro_own(cen), centre_std_um=_ro_own(cstd),
-            rotating_um=_ro_own(rot), rotating_std_um=_ro_own(rstd), b_um=_ro_own(rot * shift),
-            b_std_um=_ro_own(rstd * abs(shift)), t0=onset, turned_rad=turned, z_omega=z_w, rotating_chi2=chi,
-            misfit_ratio=tr.regime.reg["misfit"], noise_um=_ro_own(noise),
-            segment=tr._seg["id"], speed_rpm=tr._seg["speed_rpm"], n_samples=self.snap["samples"],
-            n_outliers=self.snap["outliers"], n_rejected=self.snap["rejected"], forecast=fc, gap_s=gap_s,
-            **self._limit_cycle_fields(growth, n))
-        return est
+        in_ekf, t_x = list(tr.filter.in_ekf), tr.filter.t_x
+        lcf = self._limit_cycle_fields(growth, n)
+        return SpiralEstimate.deferred(
+            lambda: _rotating_arrays(x, P, n, corr, noise, in_ekf, t_x, onset),
+            direction_probability=0.5 * math.erfc(-z_w / math.sqrt(2.0)), omega_rad_s=om, omega_std=sd_w,
+            period_s=per, period_interval_s=per_iv, alpha_per_s=al, alpha_std=sd_a, growth_per_turn=gpt,
+            growth=growth, turned_rad=turned, z_omega=z_w, forecast=fc,
+            limit_cycle_um_pp=lcf.get("limit_cycle_um_pp"),
+            limit_cycle_period_s=lcf.get("limit_cycle_period_s", math.nan), **common)

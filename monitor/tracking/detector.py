@@ -85,9 +85,39 @@ class ChangeDetector:
         """(departed, bins back): the scale with the largest significant ratio, or (False, None).
 
         Looks only once 5 bins have been seen since the reset, and only at scales not
-        longer than twice that (a longer one holds the same values as the shorter)."""
+        longer than twice that (a longer one holds the same values as the shorter).
+        Up to 7 probes in Python floats (:meth:`_test_arrays` in numpy: the same sums in the
+        same order, numpy adds fewer than 8 values from left to right)."""
         if self.rows < 5:
             return False, None
+        n = self.V.shape[1]
+        if n > 7:
+            return self._test_arrays()
+        thr = self._thr.get(("list", n))
+        if thr is None:
+            thr = self._thr[("list", n)] = [1.0] + [self.threshold(k) for k in range(1, n + 1)]
+        lim = 2 * self.rows
+        best, ib = -1.0, 0
+        for i, (srow, vrow) in enumerate(zip(self.S.tolist(), self.V.tolist())):
+            if SCALES[i] > lim:
+                break  # the scales increase
+            T, k = 0.0, 0
+            for s, v in zip(srow, vrow):
+                if v > 1e-12:
+                    T += (s.real * s.real + s.imag * s.imag) / v
+                    k += 1
+            if k:
+                r = T / thr[k]
+                if r != r:
+                    return False, None  # NaN: numpy's argmax picks it, and it is not > 1
+                if r > best:
+                    best, ib = r, i
+        if not best > 1.0:
+            return False, None
+        return True, min(SCALES[ib], self.rows)
+
+    def _test_arrays(self):
+        """:meth:`test` in numpy (any number of probes)."""
         V = self.V
         ok = V > 1e-12
         S = self.S

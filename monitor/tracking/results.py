@@ -27,6 +27,17 @@ def _ro_own(a):
     return a
 
 
+_NAN_RO = {}
+
+
+def _nan_ro(n):
+    """A read-only array of n NaN (shared: nobody can write it)."""
+    a = _NAN_RO.get(n)
+    if a is None:
+        a = _NAN_RO[n] = _ro(np.full(n, math.nan))
+    return a
+
+
 def _cx(a):
     return [[_num(float(np.real(x))), _num(float(np.imag(x)))] for x in a]
 
@@ -168,7 +179,43 @@ class SpiralEstimate:
 
     def __post_init__(self):
         if self.limit_cycle_um_pp is None:
-            object.__setattr__(self, "limit_cycle_um_pp", _ro(np.full(len(self.probes), math.nan)))
+            object.__setattr__(self, "limit_cycle_um_pp", _nan_ro(len(self.probes)))
+
+    @classmethod
+    def deferred(cls, fill, **fields):
+        """An estimate of which the fields ``fields`` are given and the others are computed
+        at the first access of any of them, by ``fill()`` (a dict of them). The tracker
+        builds an estimate every bin and most callers read a few scalars of it: the arrays
+        (centres, rotating parts and their standard deviations) cost most of the build.
+        ``fill`` must depend only on values captured when it was made (copies of the
+        filter's arrays), so the estimate is the value it would have been if computed
+        at once. The fields with a default (``forecast`` and after it) are always given."""
+        e = object.__new__(cls)
+        d = e.__dict__
+        d.update(fields)
+        if "limit_cycle_um_pp" not in d or d["limit_cycle_um_pp"] is None:
+            d["limit_cycle_um_pp"] = _nan_ro(len(d["probes"]))
+        d["_fill"] = fill
+        return e
+
+    def _materialise(self):
+        d = self.__dict__
+        fill = d.get("_fill")
+        if fill is not None:
+            d.update(fill())
+            del d["_fill"]
+
+    def __getattr__(self, name):
+        # called only when the normal lookup fails: a field of a deferred estimate not yet computed
+        if "_fill" not in self.__dict__:
+            raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+        self._materialise()
+        return getattr(self, name)
+
+    def __getstate__(self):
+        """Every field computed (pickle and copy never see the deferred part)."""
+        self._materialise()
+        return dict(self.__dict__)
 
     @property
     def limit_cycle_max_um_pp(self) -> float:
