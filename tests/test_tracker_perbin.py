@@ -13,6 +13,8 @@ import pytest
 from monitor.io.records import Sample
 from monitor.tracking.assess import _rotating_of
 from monitor.tracking.detector import ChangeDetector
+from monitor.tracking.ekf import _dphi1, _lam_scalars, transition, transition_jacobian
+from monitor.tracking.filtering import whiten
 from monitor.tracking.results import SpiralEstimate
 from monitor.tracking.tracker import SpiralTracker
 
@@ -122,3 +124,62 @@ def test_detector_test_equals_the_numpy_formula(n):
         assert got == want and type(got[1]) is type(want[1])
         seen.add(got[0])
     assert seen == {True, False}
+
+
+def _jacobian_plain(x, dt, n):
+    """F = df/dx as numpy builds it (the formula ekf._jacobian had), for the comparison."""
+    lam, E, F1 = _lam_scalars(x, dt)
+    F2 = _dphi1(lam, dt)
+    F = np.eye(4 * n + 2)
+    v = x[2 : 4 * n : 4] + 1j * x[3 : 4 * n : 4]
+    dp, dv = v * F2, v * dt * E
+    for j in range(n):
+        k, m = 4 * j, 4 * n + 2
+        F[k : k + 2, k + 2 : k + 4] = [[F1.real, -F1.imag], [F1.imag, F1.real]]
+        F[k + 2 : k + 4, k + 2 : k + 4] = [[E.real, -E.imag], [E.imag, E.real]]
+        F[k : k + 2, m - 2 :] = [[dp[j].real, -dp[j].imag], [dp[j].imag, dp[j].real]]
+        F[k + 2 : k + 4, m - 2 :] = [[dv[j].real, -dv[j].imag], [dv[j].imag, dv[j].real]]
+    return F
+
+
+@pytest.mark.parametrize("n", [1, 2, 5])
+def test_jacobian_and_transition_equal_the_plain_formulas(n):
+    """FastEKF.step's F (filled from Python floats) and f(x) are exactly the numpy formulas."""
+    rng = np.random.default_rng(10 + n)
+    for _ in range(200):
+        x = rng.normal(0, 20, 4 * n + 2)
+        x[2 : 4 * n : 2] *= 10 ** rng.uniform(-4, 0)
+        x[-2:] = rng.normal(0, 1e-4), rng.normal(0, 3e-3) * rng.integers(0, 2)
+        dt = float(rng.choice([0.0, 1e-3, 10.0, rng.uniform(1, 600)]))
+        assert np.array_equal(transition_jacobian(x, dt, n), _jacobian_plain(x, dt, n))
+        lam, E, F1 = _lam_scalars(x, dt)
+        v = x[2 : 4 * n : 4] + 1j * x[3 : 4 * n : 4]
+        want = x.copy()
+        p = x[0 : 4 * n : 4] + 1j * x[1 : 4 * n : 4] + F1 * v
+        want[0 : 4 * n : 4], want[1 : 4 * n : 4] = p.real, p.imag
+        want[2 : 4 * n : 4], want[3 : 4 * n : 4] = (E * v).real, (E * v).imag
+        assert np.array_equal(transition(x, dt, n), want)
+
+
+def test_whiten_equals_the_numpy_formula():
+    """Filter's whitened innovations in Python floats are numpy's, bit for bit (also for
+    zeros, signed zeros, a singular block and huge values)."""
+    rng = np.random.default_rng(2)
+    for it in range(500):
+        k = int(rng.integers(1, 6))
+        A = rng.normal(size=(2 * k, 2 * k)) * 10 ** rng.uniform(-3, 3)
+        S = A @ A.T + np.diag(rng.uniform(0, 1, 2 * k))
+        y = rng.normal(size=2 * k) * 10 ** rng.uniform(-3, 3)
+        if it % 5 == 0:
+            y[rng.integers(2 * k)] = rng.choice([0.0, -0.0])
+        if it % 7 == 0:
+            S[0, 0] = S[0, 1] = 0.0
+        d = np.diagonal(S)
+        l11 = np.sqrt(np.maximum(d[0::2], 1e-300))
+        l21 = np.diagonal(S, 1)[0::2] / l11
+        l22 = np.sqrt(np.maximum(d[1::2] - l21 * l21, 1e-300))
+        e1 = y[0::2] / l11
+        want = e1 + 1j * ((y[1::2] - l21 * e1) / l22)
+        got = np.array(whiten(y, S))
+        assert np.array_equal(got.view(np.uint64), want.view(np.uint64))
+

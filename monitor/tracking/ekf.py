@@ -49,9 +49,14 @@ def _lam_scalars(x, dt):
     return lam, cmath.exp(lam * dt), _phi1(lam, dt)
 
 
-def _transition(x, dt, n, lam, E, F1):
+def _velocities(x, n):
+    """v_j of the state x (complex, n)."""
+    return x[2 : 4 * n : 4] + 1j * x[3 : 4 * n : 4]
+
+
+def _transition(x, dt, n, lam, E, F1, v=None):
     p = x[0 : 4 * n : 4] + 1j * x[1 : 4 * n : 4]
-    v = x[2 : 4 * n : 4] + 1j * x[3 : 4 * n : 4]
+    v = _velocities(x, n) if v is None else v
     p = p + F1 * v  # p(t + dt) = p + phi(lambda, dt) v
     v = E * v  # v(t + dt) = exp(lambda dt) v
     out = np.empty_like(x)
@@ -63,20 +68,33 @@ def _transition(x, dt, n, lam, E, F1):
     return out
 
 
-def _jacobian(x, dt, n, lam, E, F1):
+def _jacobian(x, dt, n, lam, E, F1, v=None):
     F2 = _dphi1(lam, dt)  # d phi / d lambda
     m = 4 * n + 2
-    F = np.eye(m)
-    v = x[2 : 4 * n : 4] + 1j * x[3 : 4 * n : 4]
-    dp = v * F2  # d p(t+dt) / d lambda
-    dv = v * dt * E  # d v(t+dt) / d lambda
-    vals = np.empty((n, 16))  # per probe: the 16 entries of F that are not those of I (_JAC_IDX)
-    # dp/dv = phi and dv/dv = e^(lambda dt) (2 x 2 real blocks of multiplication)
-    vals[:, :8] = (F1.real, F1.real, -F1.imag, F1.imag, E.real, E.real, -E.imag, E.imag)
-    vals[:, 8], vals[:, 9], vals[:, 10], vals[:, 11] = dp.real, dp.imag, -dp.imag, dp.real  # d/d alpha, d/d omega
-    vals[:, 12], vals[:, 13], vals[:, 14], vals[:, 15] = dv.real, dv.imag, -dv.imag, dv.real
-    F.flat[_JAC_IDX[n]] = vals.ravel()
+    F = _eye(m)
+    v = _velocities(x, n) if v is None else v
+    dp = (v * F2).tolist()  # d p(t+dt) / d lambda
+    dv = (v * dt * E).tolist()  # d v(t+dt) / d lambda
+    # per probe the 16 entries of F that are not those of I (_JAC_IDX): dp/dv = phi and
+    # dv/dv = e^(lambda dt) (2 x 2 real blocks of multiplication), d/d alpha, d/d omega
+    blk = [F1.real, F1.real, -F1.imag, F1.imag, E.real, E.real, -E.imag, E.imag]
+    vals = []
+    for a, b in zip(dp, dv):
+        vals += blk
+        vals += (a.real, a.imag, -a.imag, a.real, b.real, b.imag, -b.imag, b.real)
+    F.put(_JAC_IDX[n], vals)
     return F
+
+
+_EYE = {}
+
+
+def _eye(m):
+    """A new identity matrix m x m (a copy of a cached one)."""
+    e = _EYE.get(m)
+    if e is None:
+        e = _EYE[m] = np.eye(m)
+    return e.copy()
 
 
 def transition(x, dt, n):
@@ -210,9 +228,10 @@ class FastEKF:
     def step(self, dt, q_diag):
         """Predict over dt with the diagonal process noise ``q_diag``."""
         x, n = self.x, self.n
-        sc = _lam_scalars(x, dt)  # F at the prior x, then x = f(x): the scalars are shared
-        F = _jacobian(x, dt, n, *sc)
-        self.x = _transition(x, dt, n, *sc)
+        sc = _lam_scalars(x, dt)  # F at the prior x, then x = f(x): the scalars and v are shared
+        v = _velocities(x, n)
+        F = _jacobian(x, dt, n, *sc, v=v)
+        self.x = _transition(x, dt, n, *sc, v=v)
         P = F @ self.P @ F.T
         P.flat[:: P.shape[0] + 1] += q_diag  # + Q (diagonal)
         self.P = P

@@ -23,6 +23,19 @@ from .regime import _TINY_VAR
 from .states import CONFIRMED
 
 
+def whiten(y, S):
+    """Whitened innovations for the departure detector (the prior y and S of an update):
+    e = L^-1 y per probe, L the Cholesky factor of its 2 x 2 block of S (a list of complex)."""
+    out = []
+    for i in range(0, len(y), 2):
+        l11 = math.sqrt(max(S.item(i, i), 1e-300))
+        l21 = S.item(i, i + 1) / l11
+        l22 = math.sqrt(max(S.item(i + 1, i + 1) - l21 * l21, 1e-300))
+        e1 = y.item(i) / l11
+        out.append(e1 + 1j * ((y.item(i + 1) - l21 * e1) / l22))
+    return out
+
+
 class Filter:
     """Bins into the filter, dropouts, probes entering and leaving, and the EKF steps.
 
@@ -48,7 +61,7 @@ class Filter:
 
     def pos(self, j):
         x = self.ekf.x
-        return complex(x[4 * j], x[4 * j + 1])
+        return complex(x.item(4 * j), x.item(4 * j + 1))
 
     # ------------------------------------------------------------------ bins
 
@@ -280,37 +293,29 @@ class Filter:
         ekf = self.ekf
         probes = sorted(rows)
         deltas = [rows[j][1] - tb for j in probes]
-        z = np.empty(2 * len(probes))
-        Rd = np.empty(2 * len(probes))
+        z, Rd = [], []
         st = tr.regime.spd
         st = st if st.active and speed is not None else None
-        for i, j in enumerate(probes):
+        for j in probes:
             n, _, re, im = rows[j]
             if st is not None:  # the data less the speed term of the last refit
                 c = st.correction(j, speed)
                 re, im = re - c.real, im - c.imag
-            z[2 * i], z[2 * i + 1] = re, im
-            Rd[2 * i] = Rd[2 * i + 1] = tr._sigma2(j) / (2 * n)  # R: sigma^2 / (2 n) per component
-        ekf.update(z, probes, deltas, Rd)
+            z += (re, im)
+            r = tr._sigma2(j) / (2 * n)  # R: sigma^2 / (2 n) per component
+            Rd += (r, r)
+        ekf.update(np.array(z, float), probes, deltas, np.array(Rd))
         P = ekf.P
         ekf.P = 0.5 * (P + P.T)
         if not self.frozen:
             self._clip_lambda()
-        # whitened innovations for the departure detector (prior y and S of the update):
-        # e = L^-1 y per probe, L the Cholesky factor of its 2 x 2 block of S
-        y, S = ekf.y, ekf.S
-        d = np.diagonal(S)
-        l11 = np.sqrt(np.maximum(d[0::2], 1e-300))
-        l21 = np.diagonal(S, 1)[0::2] / l11
-        l22 = np.sqrt(np.maximum(d[1::2] - l21 * l21, 1e-300))
-        e1 = y[0::2] / l11
-        tr._det.push_arrays(np.array(probes), e1 + 1j * ((y[1::2] - l21 * e1) / l22))
+        tr._det.push_arrays(np.array(probes), np.array(whiten(ekf.y, ekf.S)))
 
     def _clip_lambda(self):
         x = self.ekf.x
         cfg = self.tr.config
-        x[-2] = min(max(x[-2], -cfg.alpha_max), cfg.alpha_grow_max)
-        x[-1] = min(max(x[-1], -cfg.omega_max), cfg.omega_max)
+        x[-2] = min(max(x.item(-2), -cfg.alpha_max), cfg.alpha_grow_max)
+        x[-1] = min(max(x.item(-1), -cfg.omega_max), cfg.omega_max)
 
     # ------------------------------------------------------------------ checkpoint
 
