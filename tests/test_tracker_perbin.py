@@ -183,3 +183,56 @@ def test_whiten_equals_the_numpy_formula():
         got = np.array(whiten(y, S))
         assert np.array_equal(got.view(np.uint64), want.view(np.uint64))
 
+
+
+def test_deferred_post_gap_is_computed_only_when_read():
+    """The state machine reads the post-dropout test only when its other conditions hold;
+    read, it is the test's value; after expire it cannot be computed any more."""
+    from monitor.tracking.states import DeferredPostGap, PostGap
+
+    calls = []
+
+    def compute():
+        calls.append(1)
+        return PostGap(z=5.0, sign=1, omega=1e-3, omega_std=1e-4)
+
+    d = DeferredPostGap(compute)
+    assert calls == []
+    assert (d.z, d.sign, d.omega, d.omega_std) == (5.0, 1, 1e-3, 1e-4) and d.agrees(1.1e-3, 1e-4)
+    assert calls == [1]
+    d.expire()
+    assert d.z == 5.0  # a computed value stays
+    e = DeferredPostGap(compute)
+    e.expire()
+    with pytest.raises(RuntimeError):
+        e.z  # noqa: B018
+
+
+def test_state_machine_same_with_a_deferred_post_gap():
+    """Random evidence: the state machine's alarms and states are the same whether the
+    post-dropout test is given or deferred, and a deferred one is computed only sometimes."""
+    from monitor.tracking.config import TrackerConfig
+    from monitor.tracking.states import DeferredPostGap, Evidence, PostGap, StateMachine
+
+    rng = np.random.default_rng(4)
+    cfg = TrackerConfig()
+    a, b = StateMachine(cfg), StateMachine(cfg)
+    computed = total = 0
+    states = set()
+    for i in range(3000):
+        om = float(rng.choice([-1, 1]) * rng.uniform(2e-4, 5e-3))
+        pg = PostGap(z=float(rng.uniform(0, 12)), sign=int(rng.choice([-1, 1])),
+                     omega=om * float(rng.uniform(0.5, 1.5)), omega_std=abs(om) * 0.1)
+        kw = dict(t=float(i), z=float(rng.uniform(0, 12)), chi=float(rng.uniform(0, 80)), k=2, omega=om,
+                  omega_std=abs(om) * float(rng.uniform(0.01, 0.3)), turned=float(rng.uniform(0, 8)),
+                  moving=bool(rng.random() < 0.9), adequate=bool(rng.random() < 0.8),
+                  prev_sign=int(rng.choice([-1, 1])), noise_ready=True, age_s=float(rng.uniform(0, 5e4)),
+                  data_s=float(rng.uniform(0, 5e4)), speed_moved_rpm=float(rng.random() < 0.05) * 30.0)
+        seen = []
+        d = DeferredPostGap(lambda pg=pg: seen.append(1) or pg)
+        assert a.step(Evidence(post=pg, **kw)) == b.step(Evidence(post=d, **kw))
+        assert (a.state, a.direction, a.confirmed_period) == (b.state, b.direction, b.confirmed_period)
+        computed += len(seen)
+        total += 1
+        states.add(a.state)
+    assert 0 < computed < total and len(states) == 3

@@ -23,7 +23,7 @@ from .checkpoint import copy_json
 from .results import Forecast, SpiralEstimate, _fi, _num, _ro, _ro_own, estimate_from_dict
 from .limitcycle import LIMIT_CYCLE
 from .batch import fit_window, lambda_grid, screen
-from .states import CONFIRMED, STEADY, Evidence, PostGap
+from .states import CONFIRMED, STEADY, DeferredPostGap, Evidence, PostGap
 
 
 _INDICES = {}
@@ -200,11 +200,16 @@ class Assessor:
     def _post_gap(self, om):
         """The rotation test on the data after the last dropout that could hide 1/8 turn alone
         (:func:`post_gap_test`), or None without such a dropout (or once a whole turn of data
-        follows it: then the regime's fit is dominated by what was seen after it)."""
+        follows it: then the regime's fit is dominated by what was seen after it). Deferred:
+        computed only if the state machine reads it (:class:`DeferredPostGap`)."""
         tr = self.tr
         t_big = self._big_gap_end(om)
         if t_big is None or om * (tr.filter.t_x - t_big) >= 2 * math.pi:
             return None
+        return DeferredPostGap(lambda: self._post_gap_now(t_big))
+
+    def _post_gap_now(self, t_big):
+        tr = self.tr
         T, Z, W, K = tr.regime.window_arrays(t_big)
         if K < 6:
             return PostGap(0.0, 0, math.nan, math.inf)
@@ -241,6 +246,8 @@ class Assessor:
                       data_s=t - max(reg["t_start"], tr.regime.last_gap_end()), speed_moved_rpm=moved, post=post)
         was = tr._sm.state
         out, forecast = tr._sm.step(ev)
+        if post is not None:
+            post.expire()  # what it was made of changes from here on
         if forecast:
             self._update_forecast()
         if tr._sm.state == STEADY:

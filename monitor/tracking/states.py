@@ -49,6 +49,47 @@ class PostGap:
         return self.sign * omega > 0 and abs(self.omega - omega) <= 3.0 * math.hypot(self.omega_std, omega_std)
 
 
+class DeferredPostGap:
+    """A :class:`PostGap` computed when first read, by ``compute()`` (two fits of the rows
+    after the dropout): the state machine reads it only when its other conditions hold.
+    ``compute`` reads the tracker as it is: the value must be read before the tracker
+    changes (:meth:`StateMachine.step` reads it, then the tracker calls :meth:`expire`)."""
+
+    __slots__ = ("_compute", "_value")
+
+    def __init__(self, compute):
+        self._compute, self._value = compute, None
+
+    def value(self) -> PostGap:
+        if self._value is None:
+            if self._compute is None:
+                raise RuntimeError("a post-dropout test read after the state it was made of changed")
+            self._value, self._compute = self._compute(), None
+        return self._value
+
+    def expire(self):
+        self._compute = None
+
+    @property
+    def z(self):
+        return self.value().z
+
+    @property
+    def sign(self):
+        return self.value().sign
+
+    @property
+    def omega(self):
+        return self.value().omega
+
+    @property
+    def omega_std(self):
+        return self.value().omega_std
+
+    def agrees(self, omega: float, omega_std: float) -> bool:
+        return self.value().agrees(omega, omega_std)
+
+
 @dataclass(frozen=True)
 class Evidence:
     """What the last refit says, for the state machine.
@@ -77,7 +118,7 @@ class Evidence:
     age_s: float
     data_s: float
     speed_moved_rpm: float = 0.0
-    post: PostGap | None = None
+    post: PostGap | DeferredPostGap | None = None
 
 
 class StateMachine:
@@ -115,10 +156,11 @@ class StateMachine:
         plausible = om >= math.pi / cfg.max_period_s and ev.turned >= math.pi * min(cfg.min_turn_confirm, 0.125)
         ready = ev.noise_ready and ev.k > 0 and ev.moving and plausible and not ev.speed_moved_rpm
         z = ev.z
-        # the data after the dropout alone must show the rotation too (not an alias across it)
-        post_ok = (ev.post is None or self.state == CONFIRMED
-                   or (ev.post.z >= k_s and ev.post.agrees(ev.omega, ev.omega_std)))
-        suspect = ready and post_ok and z >= k_s and ev.chi >= self._chi2(cfg.p_suspect, 2 * ev.k)
+        # the data after the dropout alone must show the rotation too (not an alias across it);
+        # read last, only when the other conditions hold (a DeferredPostGap is computed then)
+        suspect = (ready and z >= k_s and ev.chi >= self._chi2(cfg.p_suspect, 2 * ev.k)
+                   and (ev.post is None or self.state == CONFIRMED
+                        or (ev.post.z >= k_s and ev.post.agrees(ev.omega, ev.omega_std))))
         in_range = (om + 1.96 * ev.omega_std >= 2 * math.pi / cfg.max_period_s
                     and om - 1.96 * ev.omega_std <= 2 * math.pi / cfg.min_period_s)
         confirm = (suspect and ev.adequate and z >= k_c and ev.chi >= self._chi2(cfg.p_confirm, 2 * ev.k)
