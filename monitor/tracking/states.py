@@ -70,24 +70,10 @@ class DeferredPostGap:
     def expire(self):
         self._compute = None
 
-    @property
-    def z(self):
-        return self.value().z
-
-    @property
-    def sign(self):
-        return self.value().sign
-
-    @property
-    def omega(self):
-        return self.value().omega
-
-    @property
-    def omega_std(self):
-        return self.value().omega_std
-
-    def agrees(self, omega: float, omega_std: float) -> bool:
-        return self.value().agrees(omega, omega_std)
+    def __getattr__(self, name):  # z, sign, omega, omega_std, agrees: those of the value
+        if name.startswith("_"):
+            raise AttributeError(name)
+        return getattr(self.value(), name)
 
 
 @dataclass(frozen=True)
