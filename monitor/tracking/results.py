@@ -203,7 +203,7 @@ class SpiralEstimate:
         fill = d.get("_fill")
         if fill is not None:
             d.update(fill())
-            del d["_fill"]
+            d.pop("_fill", None)  # (two threads may both compute it: the same values)
 
     def __getattr__(self, name):
         # called only when the normal lookup fails: a field of a deferred estimate not yet computed
