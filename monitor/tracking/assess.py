@@ -217,10 +217,6 @@ class Assessor:
         lam = complex(tr.filter.ekf.x[-2], tr.filter.ekf.x[-1])
         return post_gap_test(T, Z, W, lam, tr.config, X=des[0] if des is not None else None)
 
-    def _rotating(self, j):
-        """r_j = v_j / lambda and its complex variance (delta method)."""
-        return _rotating_of(self.tr.filter.ekf.x, self.tr.filter.ekf.P, j)
-
     def _detect(self):
         """Hand the evidence of the last refit to the state machine; raise its alarms."""
         tr = self.tr
