@@ -1,9 +1,9 @@
 """The refit and change-test savings (branch refits) against the plain computations they replace.
 
-The dating of :meth:`monitor.tracking.change.ChangeTest.split_time` keeps the previous
-look's date among its candidates and starts its fits from the previous look's minima
-(``split_fits`` of the regime record); these tests compare it with the cold dating on
-the same cells.
+The dating of :meth:`monitor.tracking.change.ChangeTest.split_time` starts its fits from
+the previous look's minima (``split_fits`` of the regime record): compared here with the
+cold dating on the same cells. A wide refit with a Wald z below 1 skips the omega = 0
+profile: compared with that profile.
 """
 
 from __future__ import annotations
@@ -67,22 +67,6 @@ def test_warm_started_dating_decides_as_the_cold_dating(seed):
     cold_t = _look(ct, cfg, t, T, Z, W, t.size, cold, 2400.0)
     assert warm_t == cold_t and reg["split_at"] == cold["split_at"]
     assert warm_t is not None and abs(warm_t - 2400.0) <= 3 * cfg.bin
-
-
-def test_the_previous_date_is_a_dating_candidate():
-    """Two looks on the same cells date the same row (the second look evaluates the first
-    look's date itself, wherever the coarse grid falls), so the change is taken at once."""
-    cfg = TrackerConfig()
-    ct = ChangeTest(cfg, _chi2_isf, alarm=None, probes=["P0", "P1"])
-    t, T, Z, W = _stop_case(7)
-    reg = {"moving": True, "inflated": True}
-    assert _look(ct, cfg, t, T, Z, W, t.size, reg, 2400.0) is None
-    d1 = reg["split_at"]
-    # a previous date off the coarse grid (one row later than this look's): still a candidate
-    reg2 = {"moving": True, "inflated": True, "split_at": d1 + 10.0, "split_waits": 1}
-    _look(ct, cfg, t, T, Z, W, t.size, reg2, 2400.0)
-    assert d1 + 10.0 in [e[0] for e in reg2["split_fits"]]
-    assert _look(ct, cfg, t, T, Z, W, t.size, reg, 2400.0) == d1
 
 
 @pytest.mark.parametrize("seed", [23, 25, 26])

@@ -77,12 +77,11 @@ class ChangeTest:
         significant change is dated by maximum likelihood (the rows before t_k refitted too,
         onset kept; coarse, then around the best), and the new regime starts there once the
         date is interior and the same as at the previous look (else the next bin looks again,
-        at most 12 times). The previous look's date is among the times tried (the coarse
-        times move with the last row, so a maximum that stays put was otherwise seen only at
-        a nearby grid time, and the look was repeated), and each fit of the dating starts
-        from the previous look's minimum at a change time within 2 bins (``split_fits`` of
-        the record: one or two rows were added since, the minimum moved little) instead of
-        the three starts; the significance test itself keeps its starts. The departure
+        at most 12 times). A separate fit of the dating at a change time within 2 bins of
+        one the previous look dated starts from that look's minimum (``split_fits`` of the
+        record: one or two rows were added since, the minimum moved little), not from the
+        three starts, and the fit before it from that look's lambda, not the joint one's; the
+        significance test itself keeps its starts. The departure
         detector alone does not date such a change: it restarts after each departure, so its
         windows only reach back to the last one.
 
@@ -168,22 +167,13 @@ class ChangeTest:
             reg["split_waits"], reg["split_at"], reg["split_fits"] = 0, None, None
             return None
         # the change is significant: date it by maximum likelihood (coarse, then around the best)
-        t_prev = reg.get("split_at")
-        dat = set(cand)
-        if t_prev is not None:
-            # the previous look's date is a candidate too: the coarse times move with the last row,
-            # so without it a maximum that stays at t_prev is found only on a nearby grid time
-            k_prev = bisect.bisect_left(rows_t, t_prev - 1e-9)
-            if k_lo <= k_prev <= k_hi:
-                dat.add(k_prev)
-        dat = sorted(dat)
-        g = [gain(k) for k in dat]
+        g = [gain(k) for k in cand]
         i = int(np.argmax(g))
-        lo, hi = dat[max(i - 1, 0)], dat[min(i + 1, len(dat) - 1)]
+        lo, hi = cand[max(i - 1, 0)], cand[min(i + 1, len(cand) - 1)]
         for k in np.unique(np.linspace(lo, hi, 9).round().astype(int)):
             gain(int(k))
         k_best = max(full, key=lambda k: full[k])
-        t_best = float(rows_t[k_best])
+        t_best, t_prev = float(rows_t[k_best]), reg.get("split_at")
         reg["split_at"] = t_best
         reg["split_fits"] = [[float(rows_t[k]), a.real, a.imag, b.real, b.imag] for k, (a, b) in sorted(lams.items())]
         stable = t_prev is not None and abs(t_best - t_prev) <= 1.5 * self.bin_s
