@@ -40,6 +40,8 @@ class Gate:
         self.last_good = [None] * n  # last sample that passed the gate, per probe
         self.forced_departure = None  # a run of outliers that is a continuous departure (time)
         self.cache = [None] * n  # per probe (p, v, lambda, S entries, P_vv): the prediction
+        self.tau_long = 8 * tr._bin_s  # a prediction further ahead propagates the covariance (_d2_full)
+        self._phi_tau = self._phi_lam = self._phi = None  # the last phi(lambda, tau) of d2 (transient)
 
     def add_probe(self):
         self.pending.append([])
@@ -68,23 +70,29 @@ class Gate:
                 continue
             k = 4 * j
             mis = mis_all[j] if j < len(mis_all) else 0.0
-            s2 = (tr._sigma2(j) + mis) / 2  # noise, and the slow misfit of the model (last refit)
-            a, b, d = P[k, k] + s2, P[k, k + 1], P[k + 1, k + 1] + s2
+            s2 = float((tr._sigma2(j) + mis) / 2)  # noise, and the slow misfit of the model (last refit)
+            # Python floats (P.item): d2 runs per sample, and float arithmetic is numpy's, faster
+            a, b, d = P.item(k, k) + s2, P.item(k, k + 1), P.item(k + 1, k + 1) + s2
             self.cache[j] = (complex(x[k], x[k + 1]), complex(x[k + 2], x[k + 3]), lam, a, b, d,
-                             0.5 * (P[k + 2, k + 2] + P[k + 3, k + 3]))
+                             0.5 * (P.item(k + 2, k + 2) + P.item(k + 3, k + 3)))
 
     def d2(self, j, t, z):
         """Mahalanobis distance^2 (2 dof) of a sample from the prediction of its probe."""
         p, v, lam, a, b, d, pvv = self.cache[j]
         tau = t - self.tr.filter.t_x
-        if tau > 8 * self.tr._bin_s:
+        if tau > self.tau_long:
             return self._d2_full(j, tau, z)
         if tau:
-            p = p + _phi1(lam, tau) * v
+            if tau != self._phi_tau or lam is not self._phi_lam:  # the probes of one vector share t
+                self._phi_tau, self._phi_lam, self._phi = tau, lam, _phi1(lam, tau)
+            p = p + self._phi * v
             g = pvv * tau * tau  # growth of the position variance with the velocity's
             a, d = a + g, d + g
         yr, yi = z.real - p.real, z.imag - p.imag
-        return (d * yr * yr - 2 * b * yr * yi + a * yi * yi) / (a * d - b * b)
+        den = a * d - b * b
+        if not den:  # degenerate: numpy's inf or nan, not Python's ZeroDivisionError
+            return np.float64(d * yr * yr - 2 * b * yr * yi + a * yi * yi) / den
+        return (d * yr * yr - 2 * b * yr * yi + a * yi * yi) / den
 
     def _d2_full(self, j, tau, z):
         """d2 with the covariance propagated over a long gap (J P J^T)."""
@@ -101,17 +109,17 @@ class Gate:
     def check(self, j, t, z, zc, spd):
         """Gate sample z of probe j at t (zc: z less the speed term, as the filter sees it).
         True when it is data (the caller bins it), False when it is held back."""
-        tr = self.tr
         bad = self.d2(j, t, zc) > self.thr
-        what = tr._pq.record(j, bad)  # feed the data-quality stage
+        what = self.tr._pq.record(j, bad)  # feed the data-quality stage
         if what is not None:
             self._quality(j, t, what)
         if bad:
             self._outlier(j, t, z, spd)
             return False
         self.last_good[j] = t
-        if self.pending[j]:
-            self.pending[j] = []
+        pend = self.pending
+        if pend[j]:
+            pend[j] = []
         if self.pending_step is not None:
             self._pending_step_seen(j, t)
         return True

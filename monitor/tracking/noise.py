@@ -54,7 +54,8 @@ class NoiseEstimator:
         self._n = []  # values seen in total
         self._new = []  # values since the last median
         self._s2 = []  # own estimate (None before n_start values)
-        self._last = []  # per probe: up to two (t, z)
+        self._nlast = []  # per probe: how many of the last two samples are held (0, 1, 2)
+        self._last = []  # per probe: [t0, z0, t1, z1], the last two samples (oldest first)
         self.pool = None  # estimate pooled over the probes (None before n_start values)
 
     def add_probe(self) -> int:
@@ -63,7 +64,8 @@ class NoiseEstimator:
         self._n.append(0)
         self._new.append(0)
         self._s2.append(None)
-        self._last.append([])
+        self._nlast.append(0)
+        self._last.append([None, None, None, None])
         return len(self._n) - 1
 
     @property
@@ -77,17 +79,22 @@ class NoiseEstimator:
     def update(self, j: int, t: float, z: complex):
         """Feed one valid sample of probe j (s, um)."""
         last = self._last[j]
-        if len(last) == 2:
-            (t0, z0), (t1, z1) = last
+        k = self._nlast[j]
+        if k == 2:
+            t0, z0, t1, z1 = last
             h1, h2 = t1 - t0, t - t1
             if h1 > 0 and h2 > 0 and t - t0 <= self.max_span_s:
                 a = h2 / (h1 + h2)
                 e = z1 - (a * z0 + (1 - a) * z)
                 self._push(j, (e.real * e.real + e.imag * e.imag) / (1 + a * a + (1 - a) * (1 - a)))
-            last[0] = last[1]
-            last[1] = (t, z)
+            last[0] = t1
+            last[1] = z1
+            last[2] = t
+            last[3] = z
         else:
-            last.append((t, z))
+            last[2 * k] = t
+            last[2 * k + 1] = z
+            self._nlast[j] = k + 1
 
     def _push(self, j, u):
         n = self._n[j]
@@ -96,14 +103,16 @@ class NoiseEstimator:
         if n < R:
             vals[n] = u
         else:
-            vals[self._pos[j]] = u
-            self._pos[j] = (self._pos[j] + 1) % R
+            p = self._pos[j]
+            vals[p] = u
+            self._pos[j] = p + 1 if p + 1 < R else 0
         n += 1
         self._n[j] = n
-        self._new[j] += 1
-        if n >= self.n_start and (n < R or self._new[j] >= self.refresh):
+        new = self._new[j] + 1
+        if n >= self.n_start and (n < R or new >= self.refresh):
             self._s2[j] = _median(vals[: min(n, R)]) / LN2
-            self._new[j] = 0
+            new = 0
+        self._new[j] = new
         if n < 32:
             # the pool, while this probe is young: the median of all values of all probes
             allv = np.concatenate([v[: min(k, R)] for v, k in zip(self._vals, self._n)])
@@ -126,7 +135,7 @@ class NoiseEstimator:
 
     def forget_last(self, j: int):
         """Break the chain of probe j (its next samples start new triples): after a step."""
-        self._last[j] = []
+        self._nlast[j] = 0
 
     # ---- checkpoint
     def to_dict(self) -> dict:
@@ -134,7 +143,8 @@ class NoiseEstimator:
         return {"ring": R, "n_start": self.n_start, "refresh": self.refresh, "max_span_s": self.max_span_s,
                 "vals": pack(np.stack(self._vals) if self._vals else np.zeros((0, R)), "f4"),
                 "pos": list(self._pos), "n": list(self._n), "new": list(self._new), "s2": list(self._s2),
-                "last": [[[t, z.real, z.imag] for (t, z) in last] for last in self._last], "pool": self.pool}
+                "last": [[[last[2 * i], last[2 * i + 1].real, last[2 * i + 1].imag] for i in range(k)]
+                         for last, k in zip(self._last, self._nlast)], "pool": self.pool}
 
     @classmethod
     def from_dict(cls, d: dict) -> "NoiseEstimator":
@@ -142,7 +152,9 @@ class NoiseEstimator:
         vals = unpack(d["vals"])
         ne._vals = [vals[j].copy() for j in range(vals.shape[0])]
         ne._pos, ne._n, ne._new, ne._s2 = list(d["pos"]), list(d["n"]), list(d["new"]), list(d["s2"])
-        ne._last = [[(t, complex(re, im)) for (t, re, im) in last] for last in d["last"]]
+        ne._nlast = [len(last) for last in d["last"]]
+        ne._last = [[v for (t, re, im) in last for v in (t, complex(re, im))] + [None, None] * (2 - len(last))
+                    for last in d["last"]]
         ne.pool = d["pool"]
         return ne
 

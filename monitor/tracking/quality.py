@@ -42,14 +42,19 @@ class ProbeQuality:
     def record(self, j: int, rejected: bool):
         """One gate decision for probe j. Returns "bad" when the probe crosses ``high``,
         "good" when a flagged probe falls below ``low``, else None."""
-        self.seen[j] += 1
-        self.frac[j] += ((1.0 if rejected else 0.0) - self.frac[j]) / min(self.seen[j], self.memory)
-        if not self.flagged[j] and self.seen[j] >= self.memory and self.frac[j] > self.high:
+        seen = self.seen[j] + 1
+        self.seen[j] = seen
+        m = self.memory
+        f = self.frac[j]
+        f += ((1.0 if rejected else 0.0) - f) / (seen if seen < m else m)
+        self.frac[j] = f
+        if self.flagged[j]:
+            if f < self.low:
+                self.flagged[j] = False
+                return "good"
+        elif seen >= m and f > self.high:
             self.flagged[j] = True
             return "bad"
-        if self.flagged[j] and self.frac[j] < self.low:
-            self.flagged[j] = False
-            return "good"
         return None
 
     def to_dict(self) -> dict:

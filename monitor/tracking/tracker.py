@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import copy
 import math
+from math import cos as _cos, isfinite as _isfinite, radians as _radians, sin as _sin
 
 from .assess import Assessor
 from .checkpoint import SCHEMA, copy_json, upgrade
@@ -94,7 +95,11 @@ class SpiralTracker:
         if not isinstance(self.config, TrackerConfig):
             raise TrackerError(f"config must be a TrackerConfig, not {type(self.config).__name__}")
         self._thr_cache = {}
-        self._bin_s = self.config.bin  # derived values used in the hot path
+        cfg = self.config
+        self._bin_s = cfg.bin  # derived values used in the hot path
+        self._noise2 = cfg.noise_um**2 if cfg.noise_um is not None else None
+        # the noise floor (_sigma2): (0.5 floor_pp)^2 + (|position| radians(floor_deg))^2
+        self._floor_c, self._floor_ph = (0.5 * cfg.noise_floor_um_pp) ** 2, math.radians(cfg.phase_noise_floor_deg)
         self.reset()
 
     # ------------------------------------------------------------------ lifecycle
@@ -112,6 +117,7 @@ class SpiralTracker:
                         "departures": 0, "gaps": 0}
         self._t_last = None
         self._seg = None
+        self._seg_speed = self._seg_tol = None  # the segment's speed and tolerance (_seg_bounds), transient
         self._start_segment_state()
         self._version = 0
         self._est_cache = None
@@ -195,33 +201,30 @@ class SpiralTracker:
 
     def update(self, sample) -> SpiralEstimate | None:
         """Consume one sample; return the current estimate."""
-        cfg = self.config
         t = sample.t
         if sample.quality != "good":
             return self._reject(f"quality {sample.quality}")
-        A, ph = sample.amplitude_um_pp, sample.phase_lag_deg
-        if not (math.isfinite(t) and math.isfinite(A) and math.isfinite(ph) and math.isfinite(sample.speed_rpm)):
+        A, ph, spd = sample.amplitude_um_pp, sample.phase_lag_deg, sample.speed_rpm
+        if not (_isfinite(t) and _isfinite(A) and _isfinite(ph) and _isfinite(spd)):
             return self._reject("nan")
         if A < 0:
             return self._reject("negative amplitude")
-        if self._t_last is not None and t < self._t_last - 1e-6:
+        t_prev = self._t_last
+        if t_prev is not None and t < t_prev - 1e-6:
             return self._reject("time backwards")
-        name = sample.probe
-        j = self._pidx.get(name)
+        j = self._pidx.get(sample.probe)
         if j is None:
-            if cfg.probes is not None and name not in cfg.probes:
+            name = sample.probe
+            if self.config.probes is not None and name not in self.config.probes:
                 return self._reject("unknown probe")
             j = self._add_probe(name)
         # ---- speed segment
-        spd = sample.speed_rpm
-        if self._seg is None or abs(spd - self._seg["speed_rpm"]) > max(cfg.speed_tol_frac * abs(self._seg["speed_rpm"]),
-                                                                        cfg.speed_tol_rpm):
-            self._new_segment(t, spd, name)
+        if self._seg is None or abs(spd - self._seg_speed) > self._seg_tol:
+            self._new_segment(t, spd, sample.probe)
         flt = self.filter
-        t_prev = self._t_last
         self._t_last = t
-        ang = math.radians(ph)
-        z = complex(0.5 * A * math.cos(ang), -0.5 * A * math.sin(ang))  # z = (A/2) exp(-i phi)
+        ang = _radians(ph)
+        z = complex(0.5 * A * _cos(ang), -0.5 * A * _sin(ang))  # z = (A/2) exp(-i phi)
         gt = self._gap_thr
         if gt is None or gt[0] != self._version:
             gt = self._gap_thr = (self._version, flt.gap_threshold())  # changes only with the state
@@ -235,9 +238,10 @@ class SpiralTracker:
         flt.last_seen[j] = t
         if flt.lost[j]:
             flt.probe_back(j, t)
-        self._ne.update(j, t, z)  # every valid sample: the noise does not depend on the gate
+        ne = self._ne
+        ne.update(j, t, z)  # every valid sample: the noise does not depend on the gate
         # ---- gate (only once the noise is known)
-        if flt.in_ekf[j] and self._ne.ready(j):
+        if flt.in_ekf[j] and ne.ready(j):
             st = self.regime.scheduler.spd  # the speed term of the last refit
             if not self.gate.check(j, t, z, z - st.correction(j, spd) if st.active else z, spd):
                 return self.estimate
@@ -289,6 +293,7 @@ class SpiralTracker:
         else:
             old, sid = None, 0
         self._seg = {"id": sid, "speed_rpm": float(speed), "t_start": float(t)}
+        self._seg_bounds()
         self._counts["segments"] += 1
         self._start_segment_state()
         self._touch()
@@ -296,15 +301,25 @@ class SpiralTracker:
             self._alarm(t, "segment", (probe,), f"speed {old:.0f} -> {speed:.0f} rpm: new steady-speed segment "
                                                 f"{sid}, tracking restarts")
 
+    def _seg_bounds(self):
+        """Cache the segment's speed and the change of speed that ends it, rpm."""
+        seg, cfg = self._seg, self.config
+        if seg is None:
+            self._seg_speed = self._seg_tol = None
+        else:
+            self._seg_speed = seg["speed_rpm"]
+            self._seg_tol = max(cfg.speed_tol_frac * abs(seg["speed_rpm"]), cfg.speed_tol_rpm)
+
     def _sigma2(self, j):
         """Complex noise variance of probe j, um^2 (estimate or configured, with the floor)."""
-        cfg = self.config
-        s2 = cfg.noise_um**2 if cfg.noise_um is not None else self._ne.sigma2(j)
+        s2 = self._noise2 if self._noise2 is not None else self._ne.sigma2(j)
         if s2 is None:
             s2 = 1.0  # no estimate yet: 1 um (no gate and no test runs before the estimate)
         flt = self.filter
-        amp = abs(flt.pos(j)) if flt.in_ekf[j] else 0.0
-        floor = (0.5 * cfg.noise_floor_um_pp) ** 2 + (amp * math.radians(cfg.phase_noise_floor_deg)) ** 2
+        if flt.in_ekf[j]:
+            floor = self._floor_c + (abs(flt.pos(j)) * self._floor_ph) ** 2
+        else:
+            floor = self._floor_c  # + (0 * ...)^2, which adds +0.0
         return max(s2, floor, 1e-12)
 
     def _noise_ready(self):
@@ -363,6 +378,7 @@ class SpiralTracker:
         tr._outl = list(d["outliers"])
         tr._t_last = d["t_last"]
         tr._seg = copy.deepcopy(d["seg"])
+        tr._seg_bounds()
         tr._seg_counts = dict(d["seg_counts"])
         tr._alarms = [alarm_from_dict(a) for a in d["alarms"]]
         tr._segments = [estimate_from_dict(s) for s in d["segments"]]
