@@ -205,7 +205,8 @@ class SpiralTracker:
         if sample.quality != "good":
             return self._reject(f"quality {sample.quality}")
         A, ph, spd = sample.amplitude_um_pp, sample.phase_lag_deg, sample.speed_rpm
-        if not (_isfinite(t) and _isfinite(A) and _isfinite(ph) and _isfinite(spd)):
+        if not _isfinite(t + A + ph + spd) and not (_isfinite(t) and _isfinite(A) and _isfinite(ph)
+                                                    and _isfinite(spd)):  # (a sum of finite values may overflow)
             return self._reject("nan")
         if A < 0:
             return self._reject("negative amplitude")
@@ -219,7 +220,8 @@ class SpiralTracker:
                 return self._reject("unknown probe")
             j = self._add_probe(name)
         # ---- speed segment
-        if self._seg is None or abs(spd - self._seg_speed) > self._seg_tol:
+        seg_speed = self._seg_speed
+        if seg_speed is None or abs(spd - seg_speed) > self._seg_tol:
             self._new_segment(t, spd, sample.probe)
         flt = self.filter
         self._t_last = t
@@ -231,7 +233,7 @@ class SpiralTracker:
         if flt.ekf is not None and t_prev is not None and t - t_prev > gt[1]:
             flt.dropout(t_prev, t)
         # ---- bins
-        if self._binr.due(t):
+        if t >= self._binr.t_end:  # Binner.due (t is finite)
             flt.close_bin()
         self._seg_counts["samples"] += 1
         self._counts["samples"] += 1

@@ -18,6 +18,7 @@ refits stay cheap and a checkpoint stays small.
 from __future__ import annotations
 
 import bisect
+import math
 from itertools import chain
 
 import numpy as np
@@ -31,6 +32,7 @@ class Binner:
     def __init__(self, bin_s: float):
         self.bin_s = float(bin_s)
         self.t0 = None
+        self.t_end = math.inf  # t0 + bin_s while a bin is open: a finite sample at or after it closes the bin
         self.cells = {}
         self.speed = [0, 0.0]
 
@@ -40,11 +42,12 @@ class Binner:
 
     def due(self, t: float) -> bool:
         """A sample at t closes the open bin."""
-        return self.t0 is not None and t >= self.t0 + self.bin_s
+        return self.t0 is not None and t >= self.t_end
 
     def add(self, j: int, t: float, z: complex, speed: float | None = None):
         if self.t0 is None:
             self.t0 = t
+            self.t_end = t + self.bin_s
         c = self.cells.get(j)
         if c is None:
             self.cells[j] = [1, t, z.real, z.imag]
@@ -61,7 +64,7 @@ class Binner:
         """(bin mean time, {probe: [n, t_mean, re, im]}, mean speed or None), or None for
         an empty bin; the binner is empty afterwards."""
         cells, spd = self.cells, self.speed
-        self.t0, self.cells, self.speed = None, {}, [0, 0.0]
+        self.t0, self.t_end, self.cells, self.speed = None, math.inf, {}, [0, 0.0]
         if not cells:
             return None
         rows, ntot, stot = {}, 0, 0.0
@@ -79,6 +82,7 @@ class Binner:
     def from_dict(cls, d: dict) -> "Binner":
         b = cls(d["bin_s"])
         b.t0 = d["t0"]
+        b.t_end = b.t0 + b.bin_s if b.t0 is not None else math.inf
         b.cells = {int(j): list(c) for j, c in d["cells"].items()}
         b.speed = list(d["speed"])
         return b
