@@ -80,23 +80,23 @@ class NoiseEstimator:
         """Feed one valid sample of probe j (s, um)."""
         last = self._last[j]
         k = self._nlast[j]
-        if k == 2:
-            t0, z0, t1, z1 = last
-            h1, h2 = t1 - t0, t - t1
-            if h1 > 0 and h2 > 0 and t - t0 <= self.max_span_s:
-                a = h2 / (h1 + h2)
-                e = z1 - (a * z0 + (1 - a) * z)
-                self._push(j, (e.real * e.real + e.imag * e.imag) / (1 + a * a + (1 - a) * (1 - a)))
-            last[0] = t1
-            last[1] = z1
-            last[2] = t
-            last[3] = z
-        else:
+        if k < 2:
             last[2 * k] = t
             last[2 * k + 1] = z
             self._nlast[j] = k + 1
-
-    def _push(self, j, u):
+            return
+        t0, z0, t1, z1 = last
+        last[0] = t1
+        last[1] = z1
+        last[2] = t
+        last[3] = z
+        h1, h2 = t1 - t0, t - t1
+        if not (h1 > 0 and h2 > 0 and t - t0 <= self.max_span_s):
+            return
+        a = h2 / (h1 + h2)
+        e = z1 - (a * z0 + (1 - a) * z)
+        u = (e.real * e.real + e.imag * e.imag) / (1 + a * a + (1 - a) * (1 - a))
+        # the value into probe j's ring (and its median, every ``refresh`` values once full)
         n = self._n[j]
         R = self.ring
         vals = self._vals[j]
@@ -115,7 +115,7 @@ class NoiseEstimator:
         self._new[j] = new
         if n < 32:
             # the pool, while this probe is young: the median of all values of all probes
-            allv = np.concatenate([v[: min(k, R)] for v, k in zip(self._vals, self._n)])
+            allv = np.concatenate([v[: min(m, R)] for v, m in zip(self._vals, self._n)])
             if allv.size >= self.n_start:
                 self.pool = _median(allv) / LN2
 
