@@ -60,7 +60,8 @@ class Gate:
         """Cache, per probe in the filter, the prediction and the inverse innovation covariance."""
         tr = self.tr
         flt = tr.filter
-        x, P = flt.ekf.x, flt.ekf.P
+        P = flt.ekf.P
+        x = flt.ekf.x.tolist()
         lam = complex(x[-2], x[-1])
         reg = tr.regime.reg
         mis_all = reg["misfit_um2"] if reg is not None else ()
@@ -71,7 +72,8 @@ class Gate:
             k = 4 * j
             mis = mis_all[j] if j < len(mis_all) else 0.0
             s2 = float((tr._sigma2(j) + mis) / 2)  # noise, and the slow misfit of the model (last refit)
-            # Python floats (P.item): d2 runs per sample, and float arithmetic is numpy's, faster
+            # Python floats (tolist, P.item): d2, per sample, does the same IEEE operations as on
+            # numpy scalars, several times faster
             a, b, d = P.item(k, k) + s2, P.item(k, k + 1), P.item(k + 1, k + 1) + s2
             self.cache[j] = (complex(x[k], x[k + 1]), complex(x[k + 2], x[k + 3]), lam, a, b, d,
                              0.5 * (P.item(k + 2, k + 2) + P.item(k + 3, k + 3)))

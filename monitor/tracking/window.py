@@ -57,8 +57,9 @@ class Binner:
             c[2] += z.real
             c[3] += z.imag
         if speed is not None:
-            self.speed[0] += 1
-            self.speed[1] += speed
+            sp = self.speed
+            sp[0] += 1
+            sp[1] += speed
 
     def close(self):
         """(bin mean time, {probe: [n, t_mean, re, im]}, mean speed or None), or None for
