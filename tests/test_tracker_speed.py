@@ -1,11 +1,15 @@
 """The speed term of the tracker (monitor.tracking.speedterm, monitor.tracking.projection):
 a 1x vector that turns because the speed changes is not a hot spot (issue 12)."""
 
+import csv
 import json
 import math
+import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.linalg import LinAlgWarning
 
 from monitor.io.records import Sample
 from monitor.tracking.batch import fit_window
@@ -72,6 +76,38 @@ def test_speed_design_only_when_the_speed_moves():
     X, ref, scale = speed_design(3600.0 + np.linspace(0, 20, 40), np.ones(40), 20.0, 0.5)
     assert X.shape == (40, 2) and ref == pytest.approx(3610.0) and scale == pytest.approx(10.0)
     assert speed_design(3600.0 + np.linspace(0, 20, 10), np.ones(10), 20.0, 0.5)[0].shape == (10, 1)
+
+
+def test_speed_design_no_square_when_the_speed_sat_at_two_levels():
+    """u^2 against (1, u) inflated beyond 100 gets the linear term only (the square and
+    the constant would leave p_j unidentified): a run-up's rows merged into one row before
+    a long hold (the window compacts old rows), or a speed alternating between two levels."""
+    merged = np.r_[3486.0, np.full(69, 3500.0)]
+    assert speed_design(merged, np.r_[60.0, np.full(69, 10.0)], 14.0, 0.5)[0].shape == (70, 1)
+    two = np.tile([3600.0, 3620.0], 20)
+    assert speed_design(two, np.ones(40), 20.0, 0.5)[0].shape == (40, 1)
+    ramp = np.r_[3465.0 + 7.0 * np.arange(5), np.full(60, 3500.0)]  # five speeds: u^2 is identified
+    assert speed_design(ramp, np.full(65, 10.0), 35.0, 0.5)[0].shape == (65, 2)
+
+
+def test_a_run_up_into_a_hold_keeps_the_filter_covariance_bounded():
+    """tests/data/runup_into_hold.csv (tests/data/README.md): the filter used to restart
+    from a refit with position variances of up to 3e16 um^2; every variance of a probe in
+    the filter now stays below (1 mm)^2."""
+    rows = list(csv.DictReader((Path(__file__).parent / "data" / "runup_into_hold.csv").open()))
+    tr = SpiralTracker()
+    worst = 0.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", LinAlgWarning)
+        for r in rows:
+            tr.update(Sample(float(r["t_s"]), r["probe"], float(r["amplitude_um_pp"]), float(r["phase_lag_deg"]),
+                             float(r["speed_rpm"])))
+            flt = tr.filter
+            if flt.ekf is not None:
+                d = np.diag(flt.ekf.P)
+                worst = max([worst] + [float(d[4 * j: 4 * j + 4].max()) for j in range(flt.ekf.n) if flt.in_ekf[j]])
+    assert tr.counters["samples"] == len(rows) and tr.counters["segments"] >= 2
+    assert worst < 1e6, worst
 
 
 def test_speed_term_round_trip():

@@ -27,11 +27,17 @@ from __future__ import annotations
 import numpy as np
 
 
-def speed_design(speeds, counts, change, se, *, min_rpm=1.0, long_rows=16):
+def speed_design(speeds, counts, change, se, *, min_rpm=1.0, long_rows=16, max_vif=100.0):
     """(X, ref, scale) of the speed columns for rows with mean ``speeds`` (rpm) and sample
     ``counts`` (0: no speed), or None when the speed did not move: ``change`` (rpm, the
     range of block means) must exceed 4 ``se`` (its standard error) and ``min_rpm``.
-    X is (K, q) real with q = 2 for at least ``long_rows`` rows, else 1."""
+    X is (K, q) real with q = 2 for at least ``long_rows`` rows, else 1, and q = 1 when
+    u^2 is nearly a linear function of u over the rows: its variance inflation factor
+    against (1, u), 1 / (1 - R^2) with counts as weights, above ``max_vif``. That is a
+    speed that sat at (nearly) two levels, such as a run-up into a long hold: with u^2
+    the columns nearly span the constant, and the vector's position p_j was left
+    unidentified (a variance of 1e10-1e16 um^2 in the fit and the filter restarted from
+    it)."""
     speeds = np.asarray(speeds, float)
     counts = np.asarray(counts, float)
     if not (np.isfinite(se) and change > 4.0 * se and change > min_rpm) or speeds.size < 6:
@@ -40,8 +46,21 @@ def speed_design(speeds, counts, change, se, *, min_rpm=1.0, long_rows=16):
     ref = float(np.average(speeds[ok], weights=counts[ok]))
     scale = max(float(np.abs(speeds[ok] - ref).max()), 1e-6)
     u = np.where(ok, (speeds - ref) / scale, 0.0)
-    q = 2 if speeds.size >= long_rows else 1
+    q = 2 if speeds.size >= long_rows and _vif_square(u, counts) <= max_vif else 1
     return np.column_stack([u**k for k in range(1, q + 1)]), ref, scale
+
+
+def _vif_square(u, w):
+    """Variance inflation factor of u^2 against (1, u), weights w: 1 / (1 - R^2) of the
+    weighted least-squares regression of u^2 on (1, u); inf when u^2 is exactly such a
+    line (u at two values)."""
+    sw = np.sqrt(w)
+    A = np.column_stack([sw, sw * u])
+    b = sw * u * u
+    res = b - A @ np.linalg.lstsq(A, b, rcond=None)[0]
+    tot = float(np.sum(w * (u * u - np.average(u * u, weights=w)) ** 2))
+    rss = float(res @ res)
+    return tot / rss if rss > 1e-12 * tot else np.inf
 
 
 class SpeedTerm:
