@@ -52,11 +52,13 @@ class _Problem:
 
     def __init__(self, T, Z, W, onset, shift=0.0, X=None):
         self.W = W
+        self.Wc = W.astype(complex)  # complex copies: a real-by-complex ufunc casts on every call
         self.T = T
         self._set_onset(onset, shift)
         a = W.sum(0)
         self.zc = np.where(a > 0, (W * Z).sum(0) / np.where(a > 0, a, 1.0), 0.0)
         self.Z = np.where(W > 0, Z - self.zc, 0.0)
+        self.Zc = self.Z.conj()
         self.WZ = W * self.Z
         self.r1 = self.WZ.sum(0)
         self.zz = float((self.WZ * self.Z.conj()).real.sum())
@@ -74,11 +76,14 @@ class _Problem:
             self.r1 = self.r1 - self._cross(self.g1, self.gz)
             self.zz = self.zz - float(self._cross(self.gz, self.gz).real.sum())
         self.a = a
+        self.p0 = self.r1 / np.where(a > 0, a, 1.0)  # p of a probe without motion (v = 0)
 
     def _set_onset(self, onset, shift=0.0):
         # tau = max(t - onset, 0) - shift: the parameters refer to onset + shift
         self.tau = np.where(self.W > 0, np.maximum(self.T - onset, 0.0) - shift, 0.0)
-        self.tmax = float(np.abs(self.tau).max()) if self.tau.size else 0.0
+        self.tauc = self.tau.astype(complex)
+        self.tlo, self.thi = (float(self.tau.min()), float(self.tau.max())) if self.tau.size else (0.0, 0.0)
+        self.tmax = max(-self.tlo, self.thi)
 
     def at_onset(self, onset, shift=0.0) -> "_Problem":
         """The same cells with another onset: everything but tau is shared (it does not
@@ -114,17 +119,20 @@ class _Problem:
 
     def _phi(self, lam):
         """(phi on the cells, exp(lambda tau) or None on the series branch)."""
-        tau = self.tau
+        tau = self.tauc
         if abs(lam) * self.tmax < 1e-3:
             x = lam * tau
             return tau * (1 + x * (0.5 + x * (1 / 6 + x / 24))), None
         lt = lam * tau
-        E = np.exp(np.minimum(lt.real, 600.0) + 1j * lt.imag)  # no overflow far back
+        if max(lam.real * self.tlo, lam.real * self.thi) <= 600.0:
+            E = np.exp(lt)
+        else:
+            E = np.exp(np.minimum(lt.real, 600.0) + 1j * lt.imag)  # no overflow far back
         return (E - 1.0) / lam, E
 
     def _dphi(self, lam, f, E):
         """d phi / d lambda on the cells, from :meth:`_phi`'s values."""
-        tau = self.tau
+        tau = self.tauc
         if E is None:
             x = lam * tau
             return tau * tau * (0.5 + x * (1 / 3 + x * (1 / 8 + x / 30)))
@@ -133,19 +141,22 @@ class _Problem:
     def rss_many(self, lams):
         """The RSS of :meth:`solve` for each lambda of ``lams`` (no gradient), in one pass."""
         lams = np.asarray(lams, complex)
-        tau = self.tau[None]
+        tau = self.tauc[None]
         lt = lams[:, None, None] * tau
         small = (np.abs(lams) * self.tmax < 1e-3)[:, None, None]
-        E = np.exp(np.minimum(lt.real, 600.0) + 1j * lt.imag)
+        lr = lams.real
+        if lams.size == 0 or np.max(np.maximum(lr * self.tlo, lr * self.thi)) <= 600.0:
+            E = np.exp(lt)
+        else:
+            E = np.exp(np.minimum(lt.real, 600.0) + 1j * lt.imag)  # no overflow far back
         with np.errstate(divide="ignore", invalid="ignore"):
             f = np.where(small, tau * (1 + lt * (0.5 + lt * (1 / 6 + lt / 24))),
                          (E - 1.0) / np.where(lams == 0, 1.0, lams)[:, None, None])
-        W, Z = self.W[None], self.Z[None]
-        Wf = W * f
+        Wf = self.Wc[None] * f
         a, r1 = self.a[None], self.r1[None]
         bq = _sum(Wf, 1)
         d = _sum((Wf * f.conj()).real, 1)
-        r2 = _sum(Wf.conj() * Z, 1)
+        r2 = _sum(Wf * self.Zc[None], 1).conj()
         if self.X is not None:
             gf = np.einsum("kqn,gkn->gqn", self.XW, f)
             Gi = self.Gi
@@ -156,50 +167,64 @@ class _Problem:
         det = a * d - (bq * bq.conj()).real
         active = (det > 1e-9 * np.maximum(a * d, 1e-300)) & (d > 0)
         sdet = np.where(active, det, 1.0)
-        p = np.where(active, (d * r1 - bq * r2) / sdet, r1 / np.where(a > 0, a, 1.0))
+        p = np.where(active, (d * r1 - bq * r2) / sdet, self.p0[None])
         v = np.where(active, (a * r2 - bq.conj() * r1) / sdet, 0.0)
         return np.maximum(self.zz - _sum((p.conj() * r1 + v.conj() * r2).real, 1), 0.0)
 
     def solve(self, lam, grad=False):
         """The linear parameters and RSS at lambda; with grad, the Gauss-Newton sums too
-        (:meth:`add_grad` adds them to a solve made without)."""
-        W, Z = self.W, self.Z
+        (:meth:`add_grad` adds them to a solve made without).
+
+        Per probe, with the sums a = sum w, b = sum w phi, d = sum w |phi|^2, r1 = sum w z
+        and r2 = sum w conj(phi) z (less their nuisance parts with X),
+
+            p = (d r1 - b r2) / det,   v = (a r2 - conj(b) r1) / det,   det = a d - |b|^2,
+
+        and p = r1 / a, v = 0 for a probe whose phi is not identified (det ~ 0).
+        """
         f, E = self._phi(lam)
-        Wf = W * f
+        Wf = self.Wc * f
         fc = f.conj()
         a, r1 = self.a, self.r1
         bq = _sum(Wf, 0)
         d = _sum((Wf * fc).real, 0)
-        r2 = _sum(Wf.conj() * Z, 0)
+        r2 = _sum(Wf * self.Zc, 0).conj()  # sum w conj(phi) z = conj(sum w phi conj(z))
         gf = None
         if self.X is not None:
             gf = np.einsum("kqn,kn->qn", self.XW, f)
             bq = bq - self._cross(self.g1, gf)
             d = d - self._cross(gf, gf).real
             r2 = r2 - self._cross(gf, self.gz)
-        det = a * d - (bq * bq.conj()).real
-        active = (det > 1e-9 * np.maximum(a * d, 1e-300)) & (d > 0)
+        bqc = bq.conj()
+        ad = a * d
+        det = ad - (bq * bqc).real
+        active = (det > 1e-9 * np.maximum(ad, 1e-300)) & (d > 0)
         sdet = np.where(active, det, 1.0)
-        p = np.where(active, (d * r1 - bq * r2) / sdet, r1 / np.where(a > 0, a, 1.0))
-        v = np.where(active, (a * r2 - bq.conj() * r1) / sdet, 0.0)
+        p = np.where(active, (d * r1 - bq * r2) / sdet, self.p0)
+        v = np.where(active, (a * r2 - bqc * r1) / sdet, 0.0)
+        vc = v.conj()
         # at the LS solution rss = z^H W z - theta^H B^H W z
-        rss = max(self.zz - float(_sum((p.conj() * r1 + v.conj() * r2).real, None)), 0.0)
+        rss = max(self.zz - float(_sum((p.conj() * r1 + vc * r2).real, None)), 0.0)
         out = {"lam": lam, "p": p, "v": v, "f": f, "rss": rss, "a": a, "bq": bq, "d": d, "det": sdet, "active": active,
-               "_E": E, "_gf": gf, "_fc": fc}
+               "_E": E, "_gf": gf, "_fc": fc, "_vc": vc}
         return self.add_grad(out) if grad else out
 
     def add_grad(self, s):
-        """The solve ``s`` with the Gauss-Newton sums (s1, s2, num, mll, den, df) added."""
-        W, Z = self.W, self.Z
+        """The solve ``s`` with the Gauss-Newton sums (s1, s2, num, mll, den, df) added.
+
+        With D = v dphi / d lambda the model's derivative by lambda and B = [1, phi] per
+        probe: s1, s2 = B^H W D, num = D^H W r (r the residual, the gradient's part),
+        mll = D^H W D and den = mll - (B^H W D)^H (B^H W B)^-1 (B^H W D), the projected
+        Gauss-Newton curvature; the step is num / den (Kaufman 1975).
+        """
         lam, f, p, v, a, bq, d, sdet, active = s["lam"], s["f"], s["p"], s["v"], s["a"], s["bq"], s["d"], s["det"], s["active"]
         gf = s["_gf"]
         df = self._dphi(lam, f, s["_E"])
-        Wdf = W * df
-        Wdfc = Wdf.conj()
+        Wdf = self.Wc * df
         u1 = _sum(Wdf, 0)  # sum w dphi
         u2 = _sum(Wdf * s["_fc"], 0)  # sum w conj(phi) dphi
-        u3 = _sum(Wdfc * Z, 0)  # sum w conj(dphi) z
-        u4 = _sum(Wdfc * f, 0)  # sum w conj(dphi) phi
+        u3 = _sum(Wdf * self.Zc, 0).conj()  # sum w conj(dphi) z
+        u4 = u2.conj()  # sum w conj(dphi) phi
         u5 = _sum((Wdf * df.conj()).real, 0)  # sum w |dphi|^2
         if self.X is not None:
             gd = np.einsum("kqn,kn->qn", self.XW, df)
@@ -209,7 +234,7 @@ class _Problem:
             u4 = u4 - self._cross(gd, gf)
             u5 = u5 - self._cross(gd, gd).real
         s1, s2 = v * u1, v * u2  # B^H W D with D = v dphi
-        num = complex(_sum(np.where(active, v.conj() * (u3 - p * u1.conj() - v * u4), 0.0), None))
+        num = complex(_sum(np.where(active, s["_vc"] * (u3 - p * u1.conj() - v * u4), 0.0), None))
         mdd = np.where(active, np.abs(v) ** 2 * u5, 0.0)
         q = np.where(active, (d * np.abs(s1) ** 2 + a * np.abs(s2) ** 2 - 2 * (s1.conj() * bq * s2).real) / sdet, 0.0)
         s.update(s1=s1, s2=s2, num=num, mll=float(_sum(mdd, None)), den=float(_sum(mdd - q, None)), df=df)
