@@ -42,10 +42,9 @@ class ChangeTest:
         The probe names in state order (the tracker's list, which grows in place).
 
     State: ``flags``, the data-quality alarms raised in this segment (key -> True). The
-    dating's own per-regime state (``split_waits``, ``split_at``, ``split_retry``,
-    ``split_fits``) lives in the regime record (:func:`monitor.tracking.regime.new_regime`),
-    because it ends with the regime; :meth:`split_time` reads and writes those keys of the
-    record it is given.
+    dating's own per-regime state (``split_waits``, ``split_at``, ``split_retry``) lives
+    in the regime record (:func:`monitor.tracking.regime.new_regime`), because it ends with
+    the regime; :meth:`split_time` reads and writes those keys of the record it is given.
     """
 
     #: change times tried by :meth:`split_time` (the Bonferroni factor of its test)
@@ -77,13 +76,8 @@ class ChangeTest:
         significant change is dated by maximum likelihood (the rows before t_k refitted too,
         onset kept; coarse, then around the best), and the new regime starts there once the
         date is interior and the same as at the previous look (else the next bin looks again,
-        at most 12 times). A separate fit of the dating at a change time within 2 bins of
-        one the previous look dated starts from that look's minimum (``split_fits`` of the
-        record: one or two rows were added since, the minimum moved little), not from the
-        three starts, and the fit before it from that look's lambda, not the joint one's; the
-        significance test itself keeps its starts. The departure
-        detector alone does not date such a change: it restarts after each departure, so its
-        windows only reach back to the last one.
+        at most 12 times). The departure detector alone does not date such a change: it
+        restarts after each departure, so its windows only reach back to the last one.
 
         This finds the end of a spiral when the vector then moves on a line (the heat input
         stops, the bow decays without turning): a large spiral absorbs such a return in a
@@ -133,38 +127,18 @@ class ChangeTest:
             f = sep(k)
             return 2.0 * max(tail[k] - f.rss, 0.0) / max(f.inflation, 1.0) / thr
 
-        # the previous look's dating fits of this regime, by change time: (separate lambda, before lambda)
-        warm = sorted((float(e[0]), complex(e[1], e[2]), complex(e[3], e[4])) for e in reg.get("split_fits") or ())
-        warm_t = [e[0] for e in warm]
-        lams = {}
-
-        def near(t):  # the last look's fits at the change time nearest t, if within 2 bins
-            i = bisect.bisect_left(warm_t, t)
-            best = min((e for e in warm[max(i - 1, 0):i + 1]), key=lambda e: abs(e[0] - t), default=None)
-            return best[1:] if best is not None and abs(best[0] - t) <= 2.0 * self.bin_s else None
-
         def gain(k):  # dating: the full ratio, the rows before k refitted too (onset kept)
             if k not in full:
-                w = near(float(rows_t[k]))
-                if w is not None and k not in post:
-                    # a change time within 2 bins of this one was dated at the last look, one or two
-                    # rows ago: its separate fit starts from that look's minimum, not from three starts
-                    Tp, Wp = T[k:], W[k:]
-                    t_on = min(float(rows_t[k]), float(Tp[Wp > 0].min()))
-                    post[k] = _fit_candidate(Tp, Z[k:], Wp, onset=t_on, starts=[w[0]], bounds=bounds,
-                                             X=xs(slice(k, None)))
                 f = sep(k)
-                pre = _fit_candidate(T[:k], Z[:k], W[:k], onset=fit.onset, starts=[fit.lam if w is None else w[1]],
-                                     bounds=bounds, X=xs(slice(None, k)))
+                pre = _fit_candidate(T[:k], Z[:k], W[:k], onset=fit.onset, starts=[fit.lam], bounds=bounds, X=xs(slice(None, k)))
                 full[k] = (tail[0] - pre.rss - f.rss) / max(f.inflation, pre.inflation, 1.0)
-                lams[k] = (f.lam, pre.lam)
             return full[k]
 
         cand = {K - max(int(round((K - k_lo) / 2.0**j)), 4) for j in range(1, 9)}
         cand.add(bisect.bisect_left(rows_t, t_c - 1e-9))
         cand = sorted(k for k in cand if k_lo <= k <= k_hi)
         if not cand or not any(lower(k) > 1.0 for k in reversed(cand)):  # latest (smallest) first
-            reg["split_waits"], reg["split_at"], reg["split_fits"] = 0, None, None
+            reg["split_waits"], reg["split_at"] = 0, None
             return None
         # the change is significant: date it by maximum likelihood (coarse, then around the best)
         g = [gain(k) for k in cand]
@@ -175,7 +149,6 @@ class ChangeTest:
         k_best = max(full, key=lambda k: full[k])
         t_best, t_prev = float(rows_t[k_best]), reg.get("split_at")
         reg["split_at"] = t_best
-        reg["split_fits"] = [[float(rows_t[k]), a.real, a.imag, b.real, b.imag] for k, (a, b) in sorted(lams.items())]
         stable = t_prev is not None and abs(t_best - t_prev) <= 1.5 * self.bin_s
         if (k_best >= k_hi - 1 or not stable) and reg.get("split_waits", 0) < 12:
             # dated at the last possible row (the change may be later still: the separate fit

@@ -180,19 +180,12 @@ class RefitScheduler:
             cand = list(t_end - u * span) + [h for h in reg["hints"] if reg["t_start"] <= h < t_end]
             cand = [c for c in cand if c <= last] or [reg["t_start"]]
             fit = profile_onset(T, Z, W, cand, starts=starts, bounds=bounds, grid=grid, n_grid_best=2, X=X)
+            st0 = [complex(fit.lam.real, 0.0), 0j, complex(-1.0 / max(span, 1.0), 0.0), complex(-4.0 / max(span, 1.0))]
+            fit0 = profile_onset(T, Z, W, cand, starts=st0, bounds=bounds0, X=X)
             reg["search"] = False
             reg["hints"] = []
             h = max(0.02 * (t_end - fit.onset), self.bin_s)
             reg["onset_h"], reg["onset0_h"] = h, h
-            z_wald = abs(fit.lam.imag) / max(fit.std_omega, 1e-300)
-            if z_wald < 1.0:
-                # far below any threshold: no H0 profile, as in a local refit below (the
-                # smaller Wald value can only delay a detection, never make one)
-                self.set_fit(fit, z_wald, None, T, Z, W, des)
-                self.settled(fit, z_wald, t_end)
-                return True
-            st0 = [complex(fit.lam.real, 0.0), 0j, complex(-1.0 / max(span, 1.0), 0.0), complex(-4.0 / max(span, 1.0))]
-            fit0 = profile_onset(T, Z, W, cand, starts=st0, bounds=bounds0, X=X)
         else:
             lo = t_from
             on = min(max(reg["onset"], lo), last)

@@ -39,7 +39,7 @@ def new_regime(t_start, nbins, k0=0, fresh=True):
     ``search``, ``hints``, ``onset_h``, ``onset0_h``, ``moving``, ``onset``, ``lam``, ``lam0``,
     ``onset0``, ``misfit``, ``adequate``, ``inflated``, ``z_lr``, ``sign``,
     ``prev_sign``, ``misfit_um2``, ``q_walk``); :class:`~monitor.tracking.change.ChangeTest`
-    the dating (``split_waits``, ``split_at``, ``split_retry``, ``split_fits``); :class:`Regime` the
+    the dating (``split_waits``, ``split_at``, ``split_retry``); :class:`Regime` the
     departure hold (``dep_hold``) and the assessment the limit alarm (``limit_alarm``).
     The gate, the filter and the tracker write ``rows_at_refit`` (0: refit at the next
     bin), ``hints``, ``search`` and ``gaps``.
