@@ -198,3 +198,26 @@ def test_rss_of_many_lambdas_equals_one_solve_each():
         pr = _Problem(T, Z, W, 500.0, X=cols)
         one = np.array([pr.solve(complex(g))["rss"] for g in grid])
         np.testing.assert_allclose(pr.rss_many(grid), one, rtol=1e-12)
+
+
+def test_a_probe_the_speed_columns_absorb_has_no_parameters():
+    """One cell and two speed columns: the columns explain the probe's constant exactly, so
+    the fit gives it no position or velocity (it used to get the rounding residue of
+    a = sum w - X^T W X part, 1e-13, and a variance of 1e13 um^2, in 3 of 5 draws)."""
+    K, n = 40, 2
+    t = np.arange(K) * 10.0
+    T = np.repeat(t[:, None], n, 1)
+    lam = complex(1e-4, 2 * math.pi / 3000)
+    W = np.full((K, n), 400.0)
+    W[:-1, 1] = 0.0  # probe 1: its last cell only
+    for seed in range(5):
+        rng = np.random.default_rng(seed)
+        Z = np.stack([20 + 5 * (np.exp(lam * t) - 1), 30 + 0j * t], 1) + 0.05 * (
+            rng.standard_normal((K, n)) + 1j * rng.standard_normal((K, n)))
+        X = np.column_stack([np.linspace(-1, 1, K), np.linspace(-1, 1, K) ** 2 + 0.1 * np.sin(t)])
+        X = X + 0.01 * rng.standard_normal(X.shape)
+        assert _Problem(T, Z, W, 0.0, X=X).a[1] == 0.0
+        fit = fit_window(T, Z, W, onset=0.0, starts=[lam], bounds=(-1e-2, 1e-2, 1e-2), X=X)
+        assert 1 not in fit.index["p"] and 1 not in fit.index["v"]
+        alone = fit_window(T[:, :1], Z[:, :1], W[:, :1], onset=0.0, starts=[lam], bounds=(-1e-2, 1e-2, 1e-2), X=X)
+        assert abs(fit.lam - alone.lam) < 1e-9 * abs(alone.lam)  # probe 1 changes nothing

@@ -72,7 +72,11 @@ class _Problem:
             self.g1 = Xw.sum(0)  # X^T W 1, (q, n)
             self.gz = np.einsum("kqn,kn->qn", Xw, self.Z)  # X^T W z
             c1 = self._cross(self.g1, self.g1).real
-            a = a - c1
+            # a probe whose constant the columns explain up to rounding (no more cells than
+            # columns, e.g. one cell) has no identified position: a = 0, not the rounding
+            # residue (1e-13 for a = 1e4), which gave it a variance of 1e13 um^2 and an
+            # "identified" velocity, and spoiled the restart of the filter from the fit
+            a = np.where(a - c1 > 1e-9 * a, a - c1, 0.0)
             self.r1 = self.r1 - self._cross(self.g1, self.gz)
             self.zz = self.zz - float(self._cross(self.gz, self.gz).real.sum())
         self.a = a
