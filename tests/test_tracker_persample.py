@@ -75,8 +75,6 @@ def test_noise_checkpoint_keeps_the_old_layout():
     for t in (1.0, 2.0):
         ne.update(2, t, complex(t, -t))
     assert ne.to_dict()["last"] == [[], [[5.0, 1.0, 2.0]], [[1.0, 1.0, -1.0], [2.0, 2.0, -2.0]]]
-    ne.forget_last(2)
-    assert ne.to_dict()["last"][2] == []
 
 
 def test_probe_quality_matches_the_plain_formula():

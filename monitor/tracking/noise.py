@@ -133,10 +133,6 @@ class NoiseEstimator:
         """True once probe j has an estimate (its own or the pool's)."""
         return self._s2[j] is not None or self.pool is not None
 
-    def forget_last(self, j: int):
-        """Break the chain of probe j (its next samples start new triples): after a step."""
-        self._nlast[j] = 0
-
     # ---- checkpoint
     def to_dict(self) -> dict:
         R = self.ring
