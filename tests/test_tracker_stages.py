@@ -3,6 +3,7 @@ trip, and the property it exists for."""
 
 from __future__ import annotations
 
+import csv
 import json
 import math
 
@@ -221,6 +222,7 @@ def test_opposite_probes_names_the_reversed_probe():
 class _Cfg:
     min_period_s, max_period_s = 1200.0, 18000.0
     min_turn_confirm = 0.125
+    min_growth_per_turn = 0.01
     k_suspect, k_confirm = 3.85, 5.53
     p_suspect, p_confirm = 1.2e-4, 3.2e-8
 
@@ -253,6 +255,22 @@ def test_state_machine_no_rotation_alarm_while_the_speed_moves():
     assert [k for k, _ in out] == ["cleared"] and "speed" in out[0][1]
     sm2 = StateMachine.from_dict(_Cfg(), _json(sm.to_dict()))
     assert sm2.to_dict() == sm.to_dict()
+
+
+def test_state_machine_an_approach_that_decays_faster_than_it_turns_is_no_spiral():
+    """min_growth_per_turn = 0.01: alpha + 1.96 std(alpha) >= ln(0.01) |omega| / 2 pi
+    (= -0.733 |omega|) is needed for any rotation alarm."""
+    om = 2 * math.pi / 1800
+    for alpha, std, raised in ((-4 * om, 0.2 * om, False), (-0.8 * om, 0.0, False),  # beyond doubt
+                               (-0.6 * om, 0.0, True), (-4 * om, 2 * om, True),  # a slow decay, or in doubt
+                               (math.log(0.5) / 1800, 0.0, True)):  # a spiral that halves per turn
+        sm = StateMachine(_Cfg())
+        out, _ = sm.step(_ev(alpha=alpha, alpha_std=std))
+        assert ("suspected" in [k for k, _ in out]) is raised, (alpha / om, std / om)
+    sm = StateMachine(_Cfg())
+    sm.step(_ev(z=4.5, turned=0.5))
+    out, _ = sm.step(_ev(z=4.5, turned=0.5, alpha=-2 * om, alpha_std=0.1 * om))
+    assert [k for k, _ in out] == ["cleared"] and sm.state == STEADY
 
 
 # --------------------------------------------------------------------------- the tracker's own stages (gate, filter, regime)
@@ -418,3 +436,17 @@ def test_checkpoints_of_schema_2_read_and_give_the_outputs_of_the_tracker_that_w
     assert tr.counters == ref["counters"]
     back = SpiralTracker.from_dict(json.loads(json.dumps(tr.to_dict())))
     assert back.to_dict() == tr.to_dict() and tr.to_dict()["schema"] == "spiralwatch.tracker/4"
+
+
+def test_load_cycles_and_ramps_along_lines_raise_no_suspicion():
+    """tests/data/quiet_ramps_cycles.csv (tests/data/README.md): 4 probes moving only along
+    lines (ramps, load cycles) with dropouts. At 11.6 h a ramp starting inside the regime
+    was fitted as a rotation of 372 min decaying 3.7 times faster than it turned
+    (likelihood-ratio z 4.8): "rotation suspected", cleared 3 min later."""
+    rows = list(csv.DictReader((Path(__file__).parent / "data" / "quiet_ramps_cycles.csv").open()))
+    tr = SpiralTracker()
+    for r in rows:
+        tr.update(Sample(float(r["t_s"]), r["probe"], float(r["amplitude_um_pp"]), float(r["phase_lag_deg"]),
+                         float(r["speed_rpm"])))
+    assert tr.counters["samples"] == len(rows)
+    assert [a.kind for a in tr.alarms if a.kind in ("suspected", "confirmed")] == []

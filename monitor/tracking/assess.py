@@ -236,7 +236,9 @@ class Assessor:
         if tr._sm.state == CONFIRMED and tr._sm.confirmed_period:
             om_ref = max(om_ref, 2 * math.pi / tr._sm.confirmed_period)
         post = self._post_gap(om_ref) if reg["moving"] else None
-        ev = Evidence(t=t, z=z_w, chi=chi, k=k, omega=om, omega_std=math.sqrt(max(tr.filter.ekf.P[-1, -1], 0.0)),
+        P = tr.filter.ekf.P
+        ev = Evidence(t=t, z=z_w, chi=chi, k=k, omega=om, omega_std=math.sqrt(max(P[-1, -1], 0.0)),
+                      alpha=float(tr.filter.ekf.x[-2]), alpha_std=math.sqrt(max(P[-2, -2], 0.0)),
                       turned=turned, moving=reg["moving"], adequate=reg["adequate"], prev_sign=reg.get("prev_sign", 0),
                       noise_ready=tr._noise_ready(), age_s=t - reg["t_start"],
                       data_s=t - max(reg["t_start"], tr.regime.last_gap_end()), speed_moved_rpm=moved, post=post)

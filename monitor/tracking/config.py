@@ -62,6 +62,15 @@ class TrackerConfig:
         Significance of motion (a velocity or a slow misfit) that makes a regime moving.
     suspect_false_per_day, confirm_false_per_year : float
         False-alarm rates of ``rotation suspected`` and ``spiral confirmed``.
+    min_growth_per_turn : float
+        Smallest growth per turn, exp(2 pi alpha / |omega|), of a rotation the tests
+        accept. A fit that decays faster beyond doubt (alpha + 1.96 std(alpha) below
+        ln(min_growth_per_turn) |omega| / 2 pi) describes a vector that approaches its
+        centre on a slightly curved path, an exponential approach rather than a spiral:
+        its rotating part is gone before it has turned. The default 0.01 (99 % lost per
+        turn, |alpha| > 0.73 |omega|) is far below the decay of a thermal spiral one
+        would watch (growth 0.5 to 2 per turn) and above the fits of load cycles and
+        ramps along lines (|alpha| = 2 to 7 |omega|, docs/tracker.md).
     min_turn_confirm : float
         Turns observed (|omega| x time with data since the onset) before confirming (physical guard:
         THEORY.md section 8, centre and rotation separate after about a quarter turn).
@@ -117,6 +126,7 @@ class TrackerConfig:
     motion_probability: float = 1e-3
     suspect_false_per_day: float = 1.0
     confirm_false_per_year: float = 0.1
+    min_growth_per_turn: float = 0.01
     min_turn_confirm: float = 0.125
     max_misfit: float = 0.25
     growth_confidence: float = 0.99
@@ -153,6 +163,7 @@ class TrackerConfig:
         need("step_run", isinstance(self.step_run, int) and self.step_run >= 2, "an integer >= 2")
         need("suspect_false_per_day", self.suspect_false_per_day > 0, "> 0")
         need("confirm_false_per_year", self.confirm_false_per_year > 0, "> 0")
+        need("min_growth_per_turn", 0 < self.min_growth_per_turn <= 1, "in (0, 1]")
         need("min_turn_confirm", 0 <= self.min_turn_confirm <= 1, "in [0, 1]")
         need("max_misfit", self.max_misfit > 0, "> 0")
         need("min_turn_growth", 0 <= self.min_turn_growth <= 2, "in [0, 2]")

@@ -5,8 +5,10 @@ the alarms of its transitions. Its rules (docs/tracker.md, "Detection states"):
 
 * ``rotation suspected``: z >= k_s and sum_j |r_j|^2 / var(r_j) >= chi2_(2n)(p_s), with
   at least 1/16 turn *observed* (dropouts do not count) and a period <= 2 x max_period,
-  the noise known, and the speed steady over the stretch (a vector that turns because
-  the speed changes, through a resonance, is not a hot spot);
+  the noise known, the speed steady over the stretch (a vector that turns because
+  the speed changes, through a resonance, is not a hot spot), and a rotation that does
+  not decay faster than ``min_growth_per_turn`` beyond doubt (an exponential approach on a
+  slightly curved path is not a spiral);
 * ``spiral confirmed``: the same with k_c and p_c, at least ``min_turn_confirm`` turn
   observed, slow misfit <= ``max_misfit``, the same direction at the previous refit, a
   period compatible with the configured range;
@@ -81,7 +83,7 @@ class Evidence:
     """What the last refit says, for the state machine.
 
     z : likelihood-ratio z of omega != 0; chi : rotating chi2 over k probes; omega,
-    omega_std : rad/s; turned : observed angle since the onset, rad (gap time excluded);
+    omega_std : rad/s; alpha, alpha_std : growth rate and its std, 1/s; turned : observed angle since the onset, rad (gap time excluded);
     moving : the regime moves; adequate : slow misfit <= max_misfit; prev_sign : sign of
     omega at the previous refit; noise_ready : the noise is known; age_s : time since the
     regime started; data_s : time with data since the regime start or the last dropout,
@@ -105,6 +107,8 @@ class Evidence:
     data_s: float
     speed_moved_rpm: float = 0.0
     post: PostGap | DeferredPostGap | None = None
+    alpha: float = 0.0
+    alpha_std: float = 0.0
 
 
 class StateMachine:
@@ -113,6 +117,7 @@ class StateMachine:
     def __init__(self, config):
         self.cfg = config
         self._thr = {}
+        self._log_growth_min = math.log(config.min_growth_per_turn) / (2 * math.pi)  # per rad turned
         self.reset()
 
     def reset(self):
@@ -139,7 +144,8 @@ class StateMachine:
         cfg = self.cfg
         k_s, k_c = self.thresholds
         om = abs(ev.omega)
-        plausible = om >= math.pi / cfg.max_period_s and ev.turned >= math.pi * min(cfg.min_turn_confirm, 0.125)
+        plausible = (om >= math.pi / cfg.max_period_s and ev.turned >= math.pi * min(cfg.min_turn_confirm, 0.125)
+                     and ev.alpha + 1.96 * ev.alpha_std >= self._log_growth_min * om)
         ready = ev.noise_ready and ev.k > 0 and ev.moving and plausible and not ev.speed_moved_rpm
         z = ev.z
         # the data after the dropout alone must show the rotation too (not an alias across it);
