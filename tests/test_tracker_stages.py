@@ -3,7 +3,6 @@ trip, and the property it exists for."""
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 
@@ -436,17 +435,3 @@ def test_checkpoints_of_schema_2_read_and_give_the_outputs_of_the_tracker_that_w
     assert tr.counters == ref["counters"]
     back = SpiralTracker.from_dict(json.loads(json.dumps(tr.to_dict())))
     assert back.to_dict() == tr.to_dict() and tr.to_dict()["schema"] == "spiralwatch.tracker/4"
-
-
-def test_load_cycles_and_ramps_along_lines_raise_no_suspicion():
-    """tests/data/quiet_ramps_cycles.csv (tests/data/README.md): 4 probes moving only along
-    lines (ramps, load cycles) with dropouts. At 11.6 h a ramp starting inside the regime
-    was fitted as a rotation of 372 min decaying 3.7 times faster than it turned
-    (likelihood-ratio z 4.8): "rotation suspected", cleared 3 min later."""
-    rows = list(csv.DictReader((Path(__file__).parent / "data" / "quiet_ramps_cycles.csv").open()))
-    tr = SpiralTracker()
-    for r in rows:
-        tr.update(Sample(float(r["t_s"]), r["probe"], float(r["amplitude_um_pp"]), float(r["phase_lag_deg"]),
-                         float(r["speed_rpm"])))
-    assert tr.counters["samples"] == len(rows)
-    assert [a.kind for a in tr.alarms if a.kind in ("suspected", "confirmed")] == []

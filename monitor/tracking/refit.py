@@ -17,7 +17,7 @@ import math
 
 import numpy as np
 
-from .batch import fit_drift, lambda_grid, profile_onset, refine_onset, reframe, screen
+from .batch import fit_drift, fit_window, lambda_grid, profile_onset, refine_onset, reframe, screen
 from .ekf import _dphi1, _phi1, _psd, _real_cov
 from .speedterm import SpeedTerm
 from .states import CONFIRMED, STEADY, SUSPECTED
@@ -211,6 +211,15 @@ class RefitScheduler:
                                                  bounds=bounds0, lo=lo, hi=last, h_min=0.1 * self.bin_s, X=X)
         infl = max(fit.inflation, 1.0)
         z_lr = math.sqrt(max(2.0 * (fit0.rss - fit.rss), 0.0) / infl)
+        if z_lr >= 0.75 * self.sm.thresholds[0]:
+            # H0 is H1 with omega = 0: its best fit is at least as good as H0 at H1's onset,
+            # started from H1's alpha. H0's own profile follows its previous lambda and can sit
+            # in a worse local minimum, which inflates z (a probe coming back after an outage
+            # made z 13 of a 2.3): checked wherever z can raise or hold a suspicion
+            alt = fit_window(T, Z, W, onset=fit.onset, starts=[complex(fit.lam.real, 0.0), 0j], bounds=bounds0, X=X)
+            if alt.rss < fit0.rss:
+                fit0 = alt
+                z_lr = math.sqrt(max(2.0 * (fit0.rss - fit.rss), 0.0) / infl)
         self.set_fit(fit, z_lr, fit0, T, Z, W, des)
         self.settled(fit, z_lr, t_end)
         return True
