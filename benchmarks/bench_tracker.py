@@ -678,7 +678,7 @@ def issue12(opts):
     streams = no_spiral_streams(opts.days_scale)
     if opts.streams is not None:
         streams = [s for i, s in enumerate(streams) if i in _ids(opts.streams)]
-    streams += random_quiet_streams(opts.random_streams)  # the first n of the same draw for any n
+    streams += random_quiet_streams(opts.random_streams, seed=opts.random_seed)  # the first n of a draw for any n
     jobs = ([("checkpoint", {"hours": opts.checkpoint_hours})] * (opts.checkpoint_hours > 0)
             + [("runup", r) for r in runup_streams()] * (not opts.no_runups)
             + [("stream", s) for s in streams]
@@ -814,6 +814,8 @@ def main(argv=None):
     ap.add_argument("--no-runups", action="store_true", help="issue12: skip the speed-change streams")
     ap.add_argument("--random-streams", type=int, default=20,
                     help="issue12: this many more quiet streams of 2 days, drawn at random (0: none; default 20)")
+    ap.add_argument("--random-seed", type=int, default=20261218,
+                    help="issue12: seed of that draw (another seed gives quiet streams the defaults never saw)")
     opts = ap.parse_args(argv)
     if opts.suite == "issue12" and not opts.list:
         return issue12(opts)
