@@ -83,13 +83,13 @@ class Evidence:
     """What the last refit says, for the state machine.
 
     z : likelihood-ratio z of omega != 0; chi : rotating chi2 over k probes; omega,
-    omega_std : rad/s; alpha, alpha_std : growth rate and its std, 1/s; turned : observed angle since the onset, rad (gap time excluded);
-    moving : the regime moves; adequate : slow misfit <= max_misfit; prev_sign : sign of
-    omega at the previous refit; noise_ready : the noise is known; age_s : time since the
-    regime started; data_s : time with data since the regime start or the last dropout,
-    whichever is later; speed_moved_rpm : change of the speed over the stretch tested
-    (0 when steady); post : the test on the data after the last dropout that could hide
-    1/8 turn alone, or None.
+    omega_std : rad/s; alpha, alpha_std : growth rate and its std, 1/s; turned : observed
+    angle since the onset, rad (gap time excluded); moving : the regime moves; adequate :
+    slow misfit <= max_misfit; prev_sign : sign of omega at the previous refit; noise_ready
+    : the noise is known; age_s : time since the regime started; data_s : time with data
+    since the regime start or the last dropout, whichever is later; speed_moved_rpm :
+    change of the speed over the stretch tested (0 when steady); post : the test on the
+    data after the last dropout that could hide 1/8 turn alone, or None.
     """
 
     t: float
