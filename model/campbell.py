@@ -160,21 +160,55 @@ def modal_basis(system: RotorSystem, speed: float, size: int):
     return V
 
 
-def _refine(dyn, lam, x, tol=1e-8, maxit=10):
+BACKWARD_TOL = 1e-14
+"""Target normwise backward error of a refined eigenpair (:meth:`BandedA.backward_error`):
+about 50 eps, round-off level, and above the ~1e-17 the residual reaches at convergence."""
+
+
+def _refine(dyn, lam, x, btol=BACKWARD_TOL, maxit=10):
     """Newton / nonlinear inverse iteration on A(lam) x = 0 with c^H x = 1 (Ruhe 1973).
 
-    Converges quadratically; it stops once a step is below ``tol`` |lam|, which leaves
-    an error of order (tol)^2 |lam|.
+    Stops as soon as the pair's backward error (:meth:`BandedA.backward_error`, one
+    residual from sparse products) is at most ``btol``, checked before the first step
+    too. The stopping rule is on the backward error, not on the step: Newton's error after
+    a step s is about s^2 / gap (gap = distance to the nearest other eigenvalue), so a
+    small step leaves a large error next to a close eigenvalue (a forward/backward pair
+    split by slight asymmetry). Returns (lam, x, steps), steps = -1 when ``maxit`` steps
+    did not reach ``btol``.
     """
     c = x / np.vdot(x, x)
-    for it in range(1, maxit + 1):
-        z = dyn.solve(lam, dyn.derivative_apply(lam, x))
+    for it in range(maxit + 1):
+        mx, cx, _ = products = dyn.products(x)  # the residual's products serve A'(lam) x too
+        if dyn.backward_error(lam, x, products) <= btol:
+            return lam, x, it
+        if it == maxit:
+            break
+        z = dyn.solve(lam, cx + (2 * lam) * mx)
         step = np.vdot(c, x) / np.vdot(c, z)
         lam = lam - step
         x = z / np.vdot(c, z)
-        if abs(step) <= tol * abs(lam):
-            return lam, x, it
     return lam, x, -1
+
+
+def _polish(dyn, lam, vec, idx):
+    """Eigenpairs ``lam[idx]``, ``vec[:, idx]`` (Arnoldi's) refined by :func:`_refine`
+    where their backward error is above :data:`BACKWARD_TOL`. A refinement is kept when
+    it converged and moved lam by less than half the distance to the nearest other entry
+    of ``lam`` (so it cannot jump to a neighbour). Returns copies of lam, vec and the
+    counts (refined, left unrefined)."""
+    lam, vec = lam.copy(), vec.copy()
+    refined = failed = 0
+    for i in idx:
+        new, x, it = _refine(dyn, lam[i], vec[:, i])
+        if it == 0:
+            continue
+        near = np.min(np.abs(np.delete(lam, i) - lam[i]), initial=np.inf)
+        if it > 0 and abs(new - lam[i]) < 0.5 * near:
+            lam[i], vec[:, i] = new, x
+            refined += 1
+        else:
+            failed += 1
+    return lam, vec, refined, failed
 
 
 def _projected_eigs(system, speed, k, basis, dyn=None):
@@ -208,7 +242,7 @@ def _projected_eigs(system, speed, k, basis, dyn=None):
             kth = np.sort(np.array(lams).imag)[k - 1]
             if w[i].imag > kth * (1.05 + 2.0 * move):
                 break
-        lam, x, it = _refine(dyn, w[i], V @ y[:nb, i], tol=1e-6)  # error ~ (1e-6)^2 |lam|
+        lam, x, it = _refine(dyn, w[i], V @ y[:nb, i])
         lams.append(lam), vecs.append(x), its.append(it)
         move = max(move, abs(lam - w[i]) / abs(lam))
     lams = np.array(lams)
@@ -228,9 +262,12 @@ def modes(system: RotorSystem, speed: float, n_modes: int = 12, method: str = "a
     ``method``: "dense" (all eigenvalues of the 2n first-order pencil), "sparse"
     (shift-invert Arnoldi about lam = 0 with banded LU; modes are complete up to
     |lam| = the largest found, so modes with damping ratio above about 0.85 beyond the
-    window can be missed), "projected" (the quadratic problem projected on a basis of
-    undamped modes, then every eigenpair refined by Newton's method on the full
-    banded problem to 1e-12; falls back to "sparse" if refinement is ambiguous), or
+    window can be missed; a reported pair whose backward error is above
+    :data:`BACKWARD_TOL` is refined by Newton's method, counted in the diagnostics as
+    ``refined``, or ``unrefined`` if that fails), "projected" (the quadratic problem
+    projected on a basis of undamped modes, then every eigenpair refined by Newton's
+    method on the full banded problem to a backward error of :data:`BACKWARD_TOL`;
+    falls back to "sparse" if refinement is ambiguous), or
     "auto" (dense below 60 DOFs, else projected). Modes with a damping ratio of 0.99
     or more count as overdamped and are not reported. ``dynamic``: a prebuilt
     :class:`model.series.BandedA` at ``speed`` (campbell_diagram passes one).
@@ -242,6 +279,8 @@ def modes(system: RotorSystem, speed: float, n_modes: int = 12, method: str = "a
     if method == "auto":
         method = "dense" if system.n < 60 else "projected"
     diag = {}
+    if method in ("projected", "sparse"):
+        dynamic = dynamic or BandedA(operators(system), speed)
     if method == "projected":
         if basis is None:
             basis = modal_basis(system, speed, max(3 * n_modes, n_modes + 20))
@@ -262,7 +301,11 @@ def modes(system: RotorSystem, speed: float, n_modes: int = 12, method: str = "a
             if len(wd) >= n_modes and wd[n_modes - 1] <= 0.5 * np.abs(lam).max() or k >= 2 * system.n - 2:
                 break
             k = min(2 * k, 2 * system.n - 2)
-        diag.update({"method": "sparse", "k": int(k), "radius": float(np.abs(lam).max())})
+        osc = np.flatnonzero(_oscillatory(lam))
+        # one more than kept, so that a refinement reordering the last two still keeps refined pairs
+        lam, vec, refined, unrefined = _polish(dynamic, lam, vec, osc[np.argsort(lam[osc].imag)][: n_modes + 1])
+        diag.update({"method": "sparse", "k": int(k), "radius": float(np.abs(lam).max()), "refined": refined,
+                     "unrefined": unrefined})
     elif method != "projected":
         raise ModelError(f"unknown method {method!r}; use auto, dense, sparse or projected")
     keep = np.flatnonzero(_oscillatory(lam))

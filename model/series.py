@@ -226,6 +226,7 @@ class BandedA:
         self.data = {"M": dM, "C": dC, "K": dK}
         self._ops: dict = {}
         self._lu: dict = {}
+        self._norms = None
 
     def factor(self, lam: complex):
         """(lub, piv) of A(lam) in the permuted order, cached for the last few lam."""
@@ -281,6 +282,41 @@ class BandedA:
     def stiffness_apply(self, x):
         """K(W) x."""
         return self._apply("K", x)
+
+    def products(self, x):
+        """(M x, (D + W G) x, K x) for one vector x (n,), from one stacked sparse product."""
+        op = self._ops.get("stack")
+        if op is None:
+            idx, ptr = self.ops._pattern["natural"]
+            nnz, n = len(idx), self.ops.n
+            data = np.concatenate([self.data["M"], self.data["C"], self.data["K"]])
+            ptr3 = np.concatenate([ptr[:-1], ptr[:-1] + nnz, ptr + 2 * nnz])
+            op = self._ops["stack"] = sp.csr_matrix((data, np.tile(idx, 3), ptr3), shape=(3 * n, n))
+        x = np.ascontiguousarray(x, complex)
+        y = (op @ x.reshape(-1, 1).view(float)).view(complex)[:, 0]
+        n = len(x)
+        return y[:n], y[n : 2 * n], y[2 * n :]
+
+    def backward_error(self, lam: complex, x, products=None) -> float:
+        """Normwise backward error of the pair (lam, x) of A(lam) x = 0 (Tisseur 2000):
+
+            eta = |A(lam) x| / ((|lam|^2 |M| + |lam| |D + W G| + |K|) |x|)   (2-norms),
+
+        with the 2-norms the smallest relative perturbation of M, D + W G and K that makes
+        (lam, x) exact. Here the matrix norms are the largest column 2-norms (cheap, each a
+        lower bound of the 2-norm, at least it / sqrt(n)), so ``eta`` is at least that, and
+        at least the eigenvalue's own backward error sigma_min(A(lam)) / (...) with 2-norms;
+        inf when the denominator is zero (x = 0). ``products``: :meth:`products` of x when
+        the caller has them.
+        """
+        norms = self._norms
+        if norms is None:  # from the band storage: columns hold the same entries
+            norms = self._norms = tuple(float(np.sqrt(np.max(np.sum(b * b, axis=0), initial=0.0))) for b in self.bands)
+        Mx, Cx, Kx = self.products(x) if products is None else products
+        r = (lam * lam) * Mx + lam * Cx + Kx
+        a = abs(lam)
+        den = (a * a * norms[0] + a * norms[1] + norms[2]) * np.sqrt(np.vdot(x, x).real)
+        return float(np.sqrt(np.vdot(r, r).real) / den) if den > 0 else np.inf
 
     def derivative_apply(self, lam: complex, x):
         """A'(lam) x = (2 lam M + D + W G) x = [D + W G | M] [x; 2 lam x]."""

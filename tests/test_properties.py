@@ -6,8 +6,9 @@ constant, in pedestals or grounded; seals (negative direct stiffness allowed); d
 hot spots anywhere on the shaft, measured from the bearing line or the seat chord,
 absolute or relative motion; meshes of 2 to 40 elements over the shaft plus forced nodes.
 
-Tolerance, 1e-8 relative to |lambda|. The fast solvers' eigenvalues should have a
-backward error at round-off level (checked below, < 1e-13); dense QZ on the
+Tolerance, 1e-8 relative to |lambda|. The fast solvers refine every reported pair by
+Newton on the banded problem until the pair's backward error is at most
+``model.campbell.BACKWARD_TOL`` = 1e-14, which bounds the eigenvalue's; dense QZ on the
 equilibrated first-order pencil is backward stable for the pencil, not for the quadratic
 (Higham, Li, Tisseur 2007): measured on the quadratic its backward error is 1e-15 for
 most modes and up to ~1e-10 on badly scaled machines. A forward error is at most
