@@ -173,3 +173,50 @@ def test_core_imports_without_adapters():
         if _part(m) in ("model", "tracking", "diagnosis", "io") and not m.startswith("model.plots"):
             bad += [f"{m} imports {d}" for d in deps if d.split(".")[0] in adapters]
     assert bad == []
+
+
+#: the names a stage of monitor/tracking/ may give the tracker or its context (TrackerContext)
+TRACKER_NAMES = ("tr", "tracker", "ctx", "context")
+
+
+def _tracker_coupling(source: str) -> list[str]:
+    """What in a stage module reaches into the tracker: a private attribute (``_name``) of a
+    tracker or context it holds (``tr._x``, ``self.tr._x``, ``ctx._tr``, ``self.ctx._x``), and
+    any reference to the tracker object itself (a parameter or attribute ``tr``/``tracker``):
+    a stage is given the tracker's context and the stages it uses, not the tracker."""
+    bad = []
+
+    def holder(v):  # tr, ctx, self.tr, self.ctx, ...
+        return (isinstance(v, ast.Name) and v.id in TRACKER_NAMES) or (
+            isinstance(v, ast.Attribute) and v.attr in TRACKER_NAMES and isinstance(v.value, ast.Name)
+            and v.value.id == "self")
+
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Attribute) and node.attr.startswith("_") and not node.attr.startswith("__") \
+                and holder(node.value):
+            bad.append(f"line {node.lineno}: {ast.unparse(node)}")
+        elif isinstance(node, ast.arg) and node.arg in ("tr", "tracker"):
+            bad.append(f"line {node.lineno}: parameter {node.arg}")
+        elif isinstance(node, ast.Attribute) and node.attr in ("tr", "tracker") and isinstance(node.value, ast.Name) \
+                and node.value.id == "self":
+            bad.append(f"line {node.lineno}: {ast.unparse(node)}")
+    return bad
+
+
+def test_tracking_stages_use_the_tracker_context_not_the_tracker():
+    # docs/tracker.md, "The stages": only tracker.py touches the tracker's fields
+    bad = {}
+    for m, (path, _) in MODULES.items():
+        if m.startswith("monitor.tracking.") and m != "monitor.tracking.tracker":
+            found = _tracker_coupling(path.read_text(encoding="utf-8"))
+            if found:
+                bad[m] = found
+    assert bad == {}
+
+
+def test_the_tracker_coupling_check_finds_coupling():
+    # the check above can fail: each way back to the god object is found, the interface is not
+    assert len(_tracker_coupling("def f(tr):\n    return tr._counts\n")) == 2
+    assert _tracker_coupling("class G:\n    def f(self):\n        self.tr._outl[0] += 1\n") != []
+    assert _tracker_coupling("def f(self):\n    return self.ctx._tr\n") == ["line 2: self.ctx._tr"]
+    assert _tracker_coupling("def f(self, ctx):\n    ctx.count('steps')\n    return self.filt.ekf.x\n") == []

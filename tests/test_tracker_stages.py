@@ -319,7 +319,7 @@ def test_gate_round_trip():
     t = float(tr._t_last) + 10.0
     tr.gate.check(1, t, c[1] - 30j, c[1] - 30j, 3600.0)
     d = _json(tr.gate.to_dict())
-    g2 = Gate.from_dict(tr, d)
+    g2 = Gate.from_dict(d, tr._ctx, tr.filter, tr.regime, tr._pq, tr._binr, tr._win, tr._det)
     assert g2.to_dict() == tr.gate.to_dict() and g2.pending[1][0][1] == c[1] - 30j
     g2.refresh()
     assert g2.d2(0, t, c[0] + 1.0) == tr.gate.d2(0, t, c[0] + 1.0)
@@ -344,7 +344,7 @@ def test_filter_predicts_across_a_dropout_and_restarts_only_after_the_longest_pe
 def test_filter_round_trip_is_exact():
     tr, c, _ = _steady_tracker(n=3)
     d = _json(tr.filter.to_dict())
-    f2 = Filter.from_dict(tr, d)
+    f2 = Filter.from_dict(d, tr._ctx, tr._binr, tr._win, tr._det, tr._sm, tr._lc)
     assert f2.to_dict() == tr.filter.to_dict()
     assert np.array_equal(f2.ekf.x, tr.filter.ekf.x) and np.array_equal(f2.ekf.P, tr.filter.ekf.P)
     assert f2.gap_threshold() == tr.filter.gap_threshold()
@@ -373,7 +373,7 @@ def test_regime_schedule_is_geometric_and_a_new_regime_drops_the_older_rows():
 def test_regime_round_trip():
     tr, c, _ = _steady_tracker()
     d = _json(tr.regime.to_dict())
-    r2 = Regime.from_dict(tr, d)
+    r2 = Regime.from_dict(d, tr._ctx, tr._win, tr.filter, tr._det, tr._sm)
     assert r2.to_dict() == tr.regime.to_dict() and r2.refit_due() == tr.regime.refit_due()
 
 

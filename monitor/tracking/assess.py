@@ -11,6 +11,7 @@ confirmed spiral never carries NaN estimates.
 from __future__ import annotations
 
 import cmath
+import functools
 import math
 from dataclasses import replace
 
@@ -27,6 +28,12 @@ from .states import CONFIRMED, STEADY, DeferredPostGap, Evidence, PostGap
 
 
 _INDICES = {}
+
+
+@functools.lru_cache(maxsize=8)
+def _quantile(confidence):
+    """The two-sided normal quantile of ``confidence`` (the growth label's interval)."""
+    return float(_norm.isf((1 - confidence) / 2))
 
 
 def _indices(n):
@@ -142,25 +149,47 @@ class Assessor:
 
     Owns the forecast, the held estimate (the last rotating one, held while the filter
     restarts) and the counts and noise as of the last state change (``snap``,
-    ``snap_noise``: what the estimate reports). Reads the filter, the regime, the window,
-    the state machine and the limit-cycle stage of the tracker ``tr``; raises alarms
-    through it.
+    ``snap_noise``: what the estimate reports, taken by :meth:`snapshot`).
+
+    Parameters
+    ----------
+    ctx : :class:`~monitor.tracking.tracker.TrackerContext`
+        Configuration, probe names, the segment and its counts, noise variance, whether
+        the noise is known, alarms, ``touch`` and the current estimate.
+    filt : :class:`~monitor.tracking.filtering.Filter`
+        x, P, ``t_x``, the probes in it, the bin count, the last dropout (read only).
+    regime : :class:`~monitor.tracking.regime.Regime`
+        Its record (read only), dropouts, the cells of its rows and the speed term; the
+        limit alarm is marked in it.
+    window, states, limit_cycle
+        The window (its speed), the state machine (stepped here on the evidence of each
+        refit) and the limit-cycle stage (assessed and reset here).
     """
 
-    def __init__(self, tr):
-        self.tr = tr
+    def __init__(self, ctx, filt, regime, window, states, limit_cycle):
+        self.ctx, self.config = ctx, ctx.config
+        self.filt, self.regime, self.win, self.sm, self.lc = filt, regime, window, states, limit_cycle
         self.forecast = None
         self.held = None  # last estimate with a rotation while suspected or confirmed
-        self.snap = dict(tr._seg_counts)  # counts at the last state change (in the estimate)
+        self.snap = ctx.segment_counts()  # counts at the last state change (in the estimate)
         self.snap_noise = []
+
+    def snapshot(self):
+        """The state changed: the counts and the noise the estimate reports, as of now."""
+        self.snap = self.ctx.segment_counts()
+        ekf = self.filt.ekf
+        n = ekf.n if ekf is not None else 0
+        sigma2 = self.ctx.sigma2
+        self.snap_noise = [math.sqrt(sigma2(j)) for j in range(n)]
 
     def to_dict(self) -> dict:
         return {"forecast": copy_json(self.forecast), "held": None if self.held is None else self.held.to_dict(),
                 "snap": dict(self.snap), "snap_noise": list(self.snap_noise)}
 
     @classmethod
-    def from_dict(cls, tr, d: dict) -> "Assessor":
-        a = cls(tr)
+    def from_dict(cls, d: dict, ctx, *stages) -> "Assessor":
+        """Restore; ``ctx`` and ``stages`` as for the constructor."""
+        a = cls(ctx, *stages)
         a.forecast = copy_json(d["forecast"])
         a.held = estimate_from_dict(d["held"])
         a.snap, a.snap_noise = dict(d["snap"]), list(d["snap_noise"])
@@ -169,19 +198,17 @@ class Assessor:
 
     def _stats(self):
         """Test statistics: z (likelihood ratio, last refit), rotating chi2, observed turned angle, n probes."""
-        tr = self.tr
-        x = tr.filter.ekf.x
-        if tr.filter.frozen:
+        x = self.filt.ekf.x
+        if self.filt.frozen:
             return 0.0, 0.0, 0.0, 0
-        chi, k = _rotating_chi2(x, tr.filter.ekf.P, tr.filter.in_ekf, tr.filter.ekf.n)
-        return tr.regime.reg["z_lr"], chi, self._turned(abs(float(x[-1]))), k
+        chi, k = _rotating_chi2(x, self.filt.ekf.P, self.filt.in_ekf, self.filt.ekf.n)
+        return self.regime.record()["z_lr"], chi, self._turned(abs(float(x[-1]))), k
 
     def _turned(self, om):
         """The angle (rad) turned at |omega| = ``om`` (rad/s) while there were data since the onset."""
-        tr = self.tr
-        on, t = tr.regime.reg["onset"], tr.filter.t_x
+        on, t = self.regime.record()["onset"], self.filt.t_x
         # the angle turned while there were data: a rotation is seen, never inferred across a dropout
-        turned = om * max(t - on - tr.regime.gap_time(on, t), 0.0)
+        turned = om * max(t - on - self.regime.gap_time(on, t), 0.0)
         # after a dropout that could hide 1/8 turn, the rotation must be seen again on twice the
         # angle the tests ask for (a fit can turn inside the dropout: docs/tracker.md, "Dropouts")
         t_big = self._big_gap_end(om)
@@ -192,9 +219,9 @@ class Assessor:
     def _big_gap_end(self, om):
         """End (s) of the last dropout after the onset that could hide 1/8 turn at |omega| =
         ``om`` (rad/s), or None."""
-        tr = self.tr
-        on = tr.regime.reg["onset"]
-        big = [b for a, b in tr.regime.reg.get("gaps", []) if b > on and om * (b - max(a, on)) >= math.pi / 4]
+        reg = self.regime.record()
+        on = reg["onset"]
+        big = [b for a, b in reg.get("gaps", []) if b > on and om * (b - max(a, on)) >= math.pi / 4]
         return big[-1] if big else None
 
     def _post_gap(self, om):
@@ -202,97 +229,88 @@ class Assessor:
         (:func:`post_gap_test`), or None without such a dropout (or once a whole turn of data
         follows it: then the regime's fit is dominated by what was seen after it). Deferred:
         computed only if the state machine reads it (:class:`DeferredPostGap`)."""
-        tr = self.tr
         t_big = self._big_gap_end(om)
-        if t_big is None or om * (tr.filter.t_x - t_big) >= 2 * math.pi:
+        if t_big is None or om * (self.filt.t_x - t_big) >= 2 * math.pi:
             return None
         return DeferredPostGap(lambda: self._post_gap_now(t_big))
 
     def _post_gap_now(self, t_big):
-        tr = self.tr
-        T, Z, W, K = tr.regime.window_arrays(t_big)
+        T, Z, W, K = self.regime.window_arrays(t_big)
         if K < 6:
             return PostGap(0.0, 0, math.nan, math.inf)
-        des = tr.regime.speed_columns(t_big)
-        lam = complex(tr.filter.ekf.x[-2], tr.filter.ekf.x[-1])
-        return post_gap_test(T, Z, W, lam, tr.config, X=des[0] if des is not None else None)
+        des = self.regime.speed_columns(t_big)
+        lam = complex(self.filt.ekf.x[-2], self.filt.ekf.x[-1])
+        return post_gap_test(T, Z, W, lam, self.config, X=des[0] if des is not None else None)
 
-    def _detect(self):
+    def detect(self):
         """Hand the evidence of the last refit to the state machine; raise its alarms."""
-        tr = self.tr
-        reg = tr.regime.reg
-        t = tr.filter.t_x
+        reg = self.regime.record()
+        t = self.filt.t_x
         z_w, chi, turned, k = self._stats()
-        om = tr.filter.ekf.x[-1]
+        om = self.filt.ekf.x[-1]
         moved = 0.0
-        if reg["moving"] and not tr.filter.frozen:
+        if reg["moving"] and not self.filt.frozen:
             # the stretch the rotation test looks at: from the onset, at least the last 32 bins
             # (a speed that turns round inside a short stretch moves little in it)
-            t_from = min(reg["onset"], tr._win.t[-1] - 32 * tr._bin_s)
-            change, se = tr._win.speed_change(tr._win.index(t_from))
-            if speed_moves(change, se, tr.config.speed_steady_rpm):
+            t_from = min(reg["onset"], self.win.t[-1] - 32 * self.config.bin)
+            change, se = self.win.speed_change(self.win.index(t_from))
+            if speed_moves(change, se, self.config.speed_steady_rpm):
                 moved = change
         om_ref = abs(om)  # a confirmed spiral: dropouts that could hide 1/8 turn at its rate
-        if tr._sm.state == CONFIRMED and tr._sm.confirmed_period:
-            om_ref = max(om_ref, 2 * math.pi / tr._sm.confirmed_period)
+        if self.sm.state == CONFIRMED and self.sm.confirmed_period:
+            om_ref = max(om_ref, 2 * math.pi / self.sm.confirmed_period)
         post = self._post_gap(om_ref) if reg["moving"] else None
-        P = tr.filter.ekf.P
+        P = self.filt.ekf.P
         ev = Evidence(t=t, z=z_w, chi=chi, k=k, omega=om, omega_std=math.sqrt(max(P[-1, -1], 0.0)),
-                      alpha=float(tr.filter.ekf.x[-2]), alpha_std=math.sqrt(max(P[-2, -2], 0.0)),
+                      alpha=float(self.filt.ekf.x[-2]), alpha_std=math.sqrt(max(P[-2, -2], 0.0)),
                       turned=turned, moving=reg["moving"], adequate=reg["adequate"], prev_sign=reg.get("prev_sign", 0),
-                      noise_ready=tr._noise_ready(), age_s=t - reg["t_start"],
-                      data_s=t - max(reg["t_start"], tr.regime.last_gap_end()), speed_moved_rpm=moved, post=post)
-        was = tr._sm.state
-        out, forecast = tr._sm.step(ev)
+                      noise_ready=self.ctx.noise_ready(), age_s=t - reg["t_start"],
+                      data_s=t - max(reg["t_start"], self.regime.last_gap_end()), speed_moved_rpm=moved, post=post)
+        was = self.sm.state
+        out, forecast = self.sm.step(ev)
         if post is not None:
             post.expire()  # what it was made of changes from here on
         if forecast:
             self._update_forecast()
-        if tr._sm.state == STEADY:
+        if self.sm.state == STEADY:
             self.forecast = None
             self.held = None
-            tr._lc.reset()
-        elif tr._sm.state == CONFIRMED:
+            self.lc.reset()
+        elif self.sm.state == CONFIRMED:
             self._last_turn()
         for kind, what in out:
             if not kind:
-                tr._touch()
+                self.ctx.touch()
                 continue
             if kind in ("suspected", "confirmed"):
                 what = self._reason(what, z_w, turned)
-            tr._alarm(t, kind, self._probe_names(), what)
-        if was == CONFIRMED or tr._sm.state == CONFIRMED:
-            self._check_limit()
-        if tr._sm.state != STEADY and not tr.filter.frozen:
-            tr._touch()
-            est = tr.estimate  # the rotation to hold if the filter restarts
+            self.ctx.alarm(t, kind, self.probe_names(), what)
+        if was == CONFIRMED or self.sm.state == CONFIRMED:
+            self.check_limit()
+        if self.sm.state != STEADY and not self.filt.frozen:
+            self.ctx.touch()
+            est = self.ctx.estimate()  # the rotation to hold if the filter restarts
             if math.isfinite(est.period_s) and math.isfinite(est.omega_std):
                 self.held = est
 
     def _last_turn(self):
         """Growth from turn to turn and the limit cycle (:mod:`monitor.tracking.limitcycle`)."""
-        tr = self.tr
-        om = abs(tr.filter.ekf.x[-1]) if not tr.filter.frozen else 0.0
+        om = abs(self.filt.ekf.x[-1]) if not self.filt.frozen else 0.0
         per = 2 * math.pi / om if om else (self.held.period_s if self.held is not None else math.nan)
-        tr._lc.assess(tr.filter.t_x, tr.filter.ekf.n, per, kg=self._growth_quantile(), tol=tr.config.limit_circle_tol)
+        self.lc.assess(self.filt.t_x, self.filt.ekf.n, per, kg=self._growth_quantile(), tol=self.config.limit_circle_tol)
 
     def _growth_quantile(self):
-        tr = self.tr
-        kg = tr._thr_cache.get("kg")
-        if kg is None:
-            kg = tr._thr_cache["kg"] = float(_norm.isf((1 - tr.config.growth_confidence) / 2))
-        return kg
+        return _quantile(self.config.growth_confidence)
 
-    def _check_limit(self):
-        tr = self.tr
-        cfg = tr.config
+    def check_limit(self):
+        cfg = self.config
         f = self.forecast
-        if tr._sm.state != CONFIRMED or f is None or tr.regime.reg["limit_alarm"]:
+        if self.sm.state != CONFIRMED or f is None or self.regime.record()["limit_alarm"]:
             return
-        t = tr.filter.t_x
+        t = self.filt.t_x
         if f["t_s"] is not None and f["t_s"] - t <= cfg.limit_warning_s:
-            tr.regime.reg["limit_alarm"] = True
-            tr._alarm(t, "limit", (f["probe"],), f"{f['probe']} forecast to reach {f['limit']:.0f} um pp in "
+            self.regime.mark_limit_alarm()
+            self.ctx.alarm(t, "limit", (f["probe"],), f"{f['probe']} forecast to reach {f['limit']:.0f} um pp in "
                                                    f"{max(f['t_s'] - t, 0.0) / 3600:.1f} h "
                                                    f"(90 % interval {self._fmt_h(f['t_lo_s'], t)} to "
                                                    f"{self._fmt_h(f['t_hi_s'], t)} h)")
@@ -301,13 +319,11 @@ class Assessor:
     def _fmt_h(x, t):
         return "inf" if x is None else f"{max(x - t, 0.0) / 3600:.1f}"
 
-    def _probe_names(self):
-        tr = self.tr
-        return tuple(tr._probes[j] for j in range(len(tr._probes)) if tr.filter.in_ekf[j])
+    def probe_names(self):
+        return tuple(self.ctx.probes[j] for j in range(len(self.ctx.probes)) if self.filt.in_ekf[j])
 
     def _reason(self, what, z_w, turned):
-        tr = self.tr
-        x = tr.filter.ekf.x
+        x = self.filt.ekf.x
         om, al = x[-1], x[-2]
         per = 2 * math.pi / abs(om) if om else math.inf
         return (f"{what}: {'forward' if om > 0 else 'backward'}, period {per / 60:.1f} min, growth per turn "
@@ -318,15 +334,14 @@ class Assessor:
     # ------------------------------------------------------------------ forecast
 
     def _update_forecast(self):
-        tr = self.tr
-        cfg = tr.config
+        cfg = self.config
         self.forecast = None
-        if cfg.amplitude_limit_um_pp is None or tr.filter.frozen:
+        if cfg.amplitude_limit_um_pp is None or self.filt.frozen:
             return
-        x, P = tr.filter.ekf.x, tr.filter.ekf.P
+        x, P = self.filt.ekf.x, self.filt.ekf.P
         if x[-2] <= 0:
             return
-        rng = np.random.default_rng([cfg.seed, tr.filter.nbins])
+        rng = np.random.default_rng([cfg.seed, self.filt.nbins])
         D = cfg.forecast_draws
         try:
             Lc = np.linalg.cholesky(P + np.eye(P.shape[0]) * 1e-18)
@@ -340,8 +355,8 @@ class Assessor:
         H = cfg.forecast_horizon_s
         best_t = np.full(D, np.inf)
         best_probe = np.full(D, -1)
-        for j in range(tr.filter.ekf.n):
-            if not tr.filter.in_ekf[j]:
+        for j in range(self.filt.ekf.n):
+            if not self.filt.in_ekf[j]:
                 continue
             i = 4 * j
             p = X[:, i] + 1j * X[:, i + 1]
@@ -365,35 +380,33 @@ class Assessor:
             better = first < best_t
             best_t = np.where(better, first, best_t)
             best_probe = np.where(better, j, best_probe)
-        t = tr.filter.t_x
+        t = self.filt.t_x
         if not np.isfinite(best_t[0]) and not np.isfinite(best_t).any():
             return
         srt = np.sort(best_t)  # inf (never within the horizon) sorts last; quantiles by rank
         q = [float(srt[min(int(round(f * (D - 1))), D - 1)]) for f in (0.05, 0.5, 0.95)]
         j0 = int(best_probe[0]) if best_probe[0] >= 0 else int(np.bincount(best_probe[best_probe >= 0]).argmax())
-        self.forecast = {"limit": float(cfg.amplitude_limit_um_pp), "probe": tr._probes[j0], "t_s": _num(t + float(q[1])),
+        self.forecast = {"limit": float(cfg.amplitude_limit_um_pp), "probe": self.ctx.probes[j0], "t_s": _num(t + float(q[1])),
                           "t_lo_s": _num(t + float(q[0])), "t_hi_s": _num(t + float(q[2])),
                           "p": float(np.mean(np.isfinite(best_t))), "t_from": t, "horizon": H}
 
     # ------------------------------------------------------------------ estimate and alarms
 
-    def _known_period(self):
+    def known_period(self):
         """The period the tracker knows (s): the last confirmed one, else the regime's
         fitted one if plausible (at most twice the longest configured), else None."""
-        tr = self.tr
-        if tr._sm.confirmed_period:
-            return tr._sm.confirmed_period
-        reg = tr.regime.reg
-        if reg is not None and reg["moving"] and reg["lam"] is not None and reg["lam"][1] != 0:
-            per = 2 * math.pi / abs(reg["lam"][1])
-            return per if per <= 2 * tr.config.max_period_s else None
+        if self.sm.confirmed_period:
+            return self.sm.confirmed_period
+        om = self.regime.omega()
+        if om is not None:
+            per = 2 * math.pi / abs(om)
+            return per if per <= 2 * self.config.max_period_s else None
         return None
 
     def _limit_cycle_fields(self, growth, n):
         """limit_cycle_um_pp (per probe) and limit_cycle_period_s of the estimate: NaN unless
         the growth label is a limit cycle of the last turn's fit."""
-        tr = self.tr
-        lc = tr._lc
+        lc = self.lc
         if growth != LIMIT_CYCLE or lc.growth != LIMIT_CYCLE:
             return {}
         r = np.full(n, math.nan)
@@ -403,34 +416,35 @@ class Assessor:
     def _build_estimate(self):
         """The estimate now. Its arrays are computed when first read (:meth:`SpiralEstimate.deferred`),
         from copies of the filter's x and P."""
-        tr = self.tr
-        if tr.filter.ekf is None or tr._seg is None:
+        seg = self.ctx.segment
+        if self.filt.ekf is None or seg is None:
             return None
-        cfg = tr.config
-        x, P = tr.filter.ekf.x, tr.filter.ekf.P
-        n = tr.filter.ekf.n
+        reg = self.regime.record()
+        cfg = self.config
+        x, P = self.filt.ekf.x, self.filt.ekf.P
+        n = self.filt.ekf.n
         m = x.size
         lam = complex(x[-2], x[-1])
-        frozen = tr.filter.frozen
-        names = tuple(tr._probes[:n])
+        frozen = self.filt.frozen
+        names = tuple(self.ctx.probes[:n])
         corr = None
-        if tr.regime.spd.active and tr._win.speed and tr._win.speed[-1][0]:
-            w_now = tr._win.speed[-1][1]  # the filter carries the vector at the reference speed
-            corr = [tr.regime.spd.correction(j, w_now) for j in range(n)]
-        noise = self.snap_noise[:n] + [math.sqrt(tr._sigma2(j)) for j in range(len(self.snap_noise), n)]
-        onset = tr.regime.reg["onset"] if tr.regime.reg is not None else tr.filter.t_x
-        gap_s = float(tr.filter.gap[1]) if tr.filter.gap is not None else 0.0
-        if (frozen or lam == 0) and self.held is not None and tr._sm.state != STEADY:
+        if self.regime.spd.active and self.win.speed and self.win.speed[-1][0]:
+            w_now = self.win.speed[-1][1]  # the filter carries the vector at the reference speed
+            corr = [self.regime.spd.correction(j, w_now) for j in range(n)]
+        noise = self.snap_noise[:n] + [math.sqrt(self.ctx.sigma2(j)) for j in range(len(self.snap_noise), n)]
+        onset = reg["onset"] if reg is not None else self.filt.t_x
+        gap_s = float(self.filt.gap[1]) if self.filt.gap is not None else 0.0
+        if (frozen or lam == 0) and self.held is not None and self.sm.state != STEADY:
             # suspected or confirmed, but the filter restarted (a dropout longer than the
             # longest period, a step, a new regime): the rotation holds at its last estimate
             h = self.held
-            return replace(h, t=tr.filter.t_x, state=tr._sm.state, direction=tr._sm.direction, probes=names,
+            return replace(h, t=self.filt.t_x, state=self.sm.state, direction=self.sm.direction, probes=names,
                            position_um=_ro(_positions(x, n, corr)), noise_um=_ro(np.array(noise)),
-                           segment=tr._seg["id"], speed_rpm=tr._seg["speed_rpm"], n_samples=self.snap["samples"],
+                           segment=seg["id"], speed_rpm=seg["speed_rpm"], n_samples=self.snap["samples"],
                            n_outliers=self.snap["outliers"], n_rejected=self.snap["rejected"], gap_s=gap_s)
         x, P = x.copy(), P.copy()  # what the deferred arrays are computed from
-        common = dict(t=tr.filter.t_x, state=tr._sm.state, direction=tr._sm.direction, probes=names, t0=onset,
-                      misfit_ratio=tr.regime.reg["misfit"], segment=tr._seg["id"], speed_rpm=tr._seg["speed_rpm"],
+        common = dict(t=self.filt.t_x, state=self.sm.state, direction=self.sm.direction, probes=names, t0=onset,
+                      misfit_ratio=reg["misfit"], segment=seg["id"], speed_rpm=seg["speed_rpm"],
                       n_samples=self.snap["samples"], n_outliers=self.snap["outliers"],
                       n_rejected=self.snap["rejected"], gap_s=gap_s)
         if frozen or lam == 0:
@@ -451,9 +465,9 @@ class Assessor:
         # growth: a sign only once the interval of alpha excludes zero, and never from an alpha
         # held at its search bound (its covariance there says nothing)
         at_bound = al - kg * sd_a <= -cfg.alpha_max or al + kg * sd_a >= cfg.alpha_grow_max
-        z_w, turned = tr.regime.reg["z_lr"], self._turned(abs(om))  # as _stats (the filter is not frozen)
-        lc = tr._lc if tr._sm.state == CONFIRMED and tr._lc.growth is not None else None
-        if tr._sm.state == STEADY:
+        z_w, turned = reg["z_lr"], self._turned(abs(om))  # as _stats (the filter is not frozen)
+        lc = self.lc if self.sm.state == CONFIRMED and self.lc.growth is not None else None
+        if self.sm.state == STEADY:
             growth = "none"
         elif lc is not None:
             growth = lc.growth  # the last turn's growth: a spiral that levelled off is a limit cycle
@@ -469,10 +483,10 @@ class Assessor:
             growth = "unknown"
         fc = None
         f = self.forecast
-        if f is not None and tr._sm.state == CONFIRMED:
+        if f is not None and self.sm.state == CONFIRMED:
             fc = Forecast(limit_um_pp=f["limit"], probe=f["probe"], t_s=_fi(f["t_s"]), t_lo_s=_fi(f["t_lo_s"]),
                           t_hi_s=_fi(f["t_hi_s"]), p_within_horizon=f["p"], t_from=f["t_from"], horizon_s=f["horizon"])
-        in_ekf, t_x = list(tr.filter.in_ekf), tr.filter.t_x
+        in_ekf, t_x = list(self.filt.in_ekf), self.filt.t_x
         lcf = self._limit_cycle_fields(growth, n)
         return SpiralEstimate.deferred(
             lambda: _rotating_arrays(x, P, n, corr, noise, in_ekf, t_x, onset),

@@ -10,6 +10,7 @@ regime stage (:class:`~monitor.tracking.regime.Regime`) decides on departures an
 
 :class:`Filter` owns the EKF (x, P at ``t_x``), which probes are in it, which are lost,
 when each was last seen, the typical bin spacing, the bin count and the last dropout.
+The other stages write x and P only through :meth:`Filter.restart`.
 """
 
 from __future__ import annotations
@@ -39,11 +40,32 @@ def whiten(y, S):
 class Filter:
     """Bins into the filter, dropouts, probes entering and leaving, and the EKF steps.
 
-    ``tr`` is the tracker that composes the stages (configuration, noise, window, gate,
-    regime, detector, alarms)."""
+    Parameters
+    ----------
+    ctx : :class:`~monitor.tracking.tracker.TrackerContext`
+        Configuration, probe names, noise variance, the counters (gaps, restarts), alarms
+        and ``touch``.
+    n : int
+        Probes so far.
+    binner, window : :class:`~monitor.tracking.window.Binner`, :class:`~monitor.tracking.window.Window`
+        The open bin, closed here into a row of the window.
+    detector : :class:`~monitor.tracking.detector.ChangeDetector`
+        Fed with the whitened innovations; reset at a restart.
+    states : :class:`~monitor.tracking.states.StateMachine`
+        State and confirmed period (read only).
+    limit_cycle : :class:`~monitor.tracking.limitcycle.LimitCycle`
+        Fed with the bins of a confirmed spiral.
 
-    def __init__(self, tr, n: int):
-        self.tr = tr
+    The stages that hold the filter are given by :meth:`wire`: the gate (refreshed after
+    each bin, cleared at a restart), the regime (its record, read only; the window's
+    trim, refits, new regimes and dropouts; the decisions after each bin) and the
+    assessment (the period and the probes a ``gap`` alarm names).
+    """
+
+    def __init__(self, ctx, n: int, binner, window, detector, states, limit_cycle):
+        self.ctx = ctx
+        self.binr, self.win, self.det, self.sm, self.lc = binner, window, detector, states, limit_cycle
+        self.gate = self.regime = self.assess = None  # wire()
         self.ekf = None
         self.in_ekf = [False] * n
         self.t_x = None  # time of the filter's state, s
@@ -54,6 +76,10 @@ class Filter:
         self.nbins = 0
         self.gap = None  # last dropout of the segment: [t_from, length]
 
+    def wire(self, gate, regime, assess):
+        """The stages that hold the filter (built after it): the gate, the regime, the assessment."""
+        self.gate, self.regime, self.assess = gate, regime, assess
+
     def add_probe(self):
         self.in_ekf.append(False)
         self.last_seen.append(None)
@@ -63,22 +89,29 @@ class Filter:
         x = self.ekf.x
         return complex(x.item(4 * j), x.item(4 * j + 1))
 
+    def restart(self, x, P, frozen=None):
+        """The one way other stages write the filter's state: x and P (at ``t_x``) replaced,
+        and whether lambda is estimated (``frozen``, unchanged if None)."""
+        ekf = self.ekf
+        ekf.x, ekf.P = x, P
+        if frozen is not None:
+            self.frozen = frozen
+
     # ------------------------------------------------------------------ bins
 
     def close_bin(self):
-        tr = self.tr
-        out = tr._binr.close()
+        out = self.binr.close()
         if out is None:
             return
         tb, rows, spd = out
-        win = tr._win
+        win = self.win
         n_spd = sum(c[0] for c in rows.values())
         if win.t:
             d = max(tb, win.t[-1] + 1e-6) - win.t[-1]
             self.dt_typ = d if self.dt_typ is None else 0.95 * self.dt_typ + 0.05 * min(d, 10 * self.dt_typ)
         tb = win.append(tb, rows, spd, n_spd)
         self.nbins += 1
-        regime = tr.regime
+        regime = self.regime
         if self.ekf is None:
             self._init_filter(tb, rows)
         else:
@@ -95,24 +128,25 @@ class Filter:
                 if not regime.refit("gap"):
                     regime.new_regime_at(tb, reason="gap")
                 regime.after_bin(refitted=True)
-                tr.gate.refresh()
-                tr._touch()
+                self.gate.refresh()
+                self.ctx.touch()
                 return
             self.predict(tb)
             try:
                 self._update(tb, rows, spd)
             except np.linalg.LinAlgError:
                 # a singular innovation covariance (a degenerate restart): restart from a refit
-                tr._counts["filter_restarts"] = tr._counts.get("filter_restarts", 0) + 1
+                self.ctx.count("filter_restarts")
                 if not regime.refit("singular"):
                     regime.new_regime_at(tb, reason="singular")
         regime.trim_window()
-        if tr._sm.state == CONFIRMED:  # the limit-cycle stage's history (it outlives the regimes)
-            tr._lc.add(tb, rows, tr._sigma2, tr._sm.confirmed_period)
+        sm = self.sm
+        if sm.state == CONFIRMED:  # the limit-cycle stage's history (it outlives the regimes)
+            self.lc.add(tb, rows, self.ctx.sigma2, sm.confirmed_period)
         regime.after_bin()
         self._check_probes(tb)
-        tr.gate.refresh()
-        tr._touch()
+        self.gate.refresh()
+        self.ctx.touch()
 
     # ------------------------------------------------------------------ dropouts and probes
 
@@ -123,17 +157,17 @@ class Filter:
         seen across one. A ``gap`` alarm is raised only for dropouts longer than the
         threshold at the regime's estimated period (:meth:`alarm_threshold`); the regime
         restarts only after a dropout longer than the longest configured period."""
-        tr = self.tr
-        return max((tr.config.min_period_s if per is None else per) / 16, 5 * (self.dt_typ or 0.0), 4 * tr._bin_s)
+        cfg = self.ctx.config
+        return max((cfg.min_period_s if per is None else per) / 16, 5 * (self.dt_typ or 0.0), 4 * cfg.bin)
 
     def alarm_threshold(self):
         """:meth:`gap_threshold` at the period of the moving regime's rotation (within the
         configured periods; the shortest while none is estimated), s."""
-        tr = self.tr
-        reg = tr.regime.reg
-        per = tr.config.min_period_s
-        if reg is not None and reg["moving"] and reg["lam"] is not None and reg["lam"][1] != 0:
-            per = min(max(per, 2 * math.pi / abs(reg["lam"][1])), tr.config.max_period_s)
+        cfg = self.ctx.config
+        om = self.regime.omega()
+        per = cfg.min_period_s
+        if om is not None:
+            per = min(max(per, 2 * math.pi / abs(om)), cfg.max_period_s)
         return self.gap_threshold(per)
 
     def dropout(self, t_prev, t):
@@ -141,45 +175,45 @@ class Filter:
         across the dropout (the next bin, or a refit when the step is too long to
         linearise), so the data before it are kept and the state holds. Only a dropout
         longer than ``max_period_s`` restarts the regime (from the first bin after it)."""
-        tr = self.tr
+        ctx = self.ctx
         L = t - t_prev
         if L <= self.alarm_threshold():
             # short at the regime's slow rotation, yet a fit may later turn faster inside it
             # (a line oscillation fitted as a fast spiral): kept for the rotation tests only
-            tr.regime.add_gap(t_prev, t)
+            self.regime.add_gap(t_prev, t)
             return
-        if tr._binr.open:
+        if self.binr.open:
             self.close_bin()
-        tr._counts["gaps"] += 1
+        ctx.count("gaps")
         self.gap = [t_prev, L]
-        restart = L > tr.config.max_period_s
-        n = len(tr._probes)
+        restart = L > ctx.config.max_period_s
+        n = len(ctx.probes)
         if restart:
             self.ekf = None
             self.in_ekf = [False] * n
-            tr.gate.clear()
+            self.gate.clear()
             self.lost = [False] * n
-            tr._det.reset()
+            self.det.reset()
             self.frozen = True
-            tr._win.drop_before(len(tr._win))
+            self.win.drop_before(len(self.win))
         else:
-            tr.regime.add_gap(t_prev, t)
-        per = tr.assess._known_period()
+            self.regime.add_gap(t_prev, t)
+        per = self.assess.known_period()
         turns = f" = {L / per:.2f} turn" if per else ""
-        tr._alarm(t, "gap", tr.assess._probe_names() or tuple(tr._probes),
+        ctx.alarm(t, "gap", self.assess.probe_names() or tuple(ctx.probes),
                   f"dropout: no data for {L:.0f} s{turns} (from t={t_prev:.0f} s); "
                   + ("longer than the longest period: tracking restarts, " if restart else
-                     "the filter predicts across it, ") + f"state held ({tr._sm.state})")
+                     "the filter predicts across it, ") + f"state held ({self.sm.state})")
 
     def _probe_timeout(self):
-        return 0.5 * self.tr.config.min_period_s
+        return 0.5 * self.ctx.config.min_period_s
 
     def _check_probes(self, t):
         """A probe silent for half the shortest period while others report is dropped from
         the filter (its covariance would grow without bound); it re-enters when it returns."""
-        tr = self.tr
+        ctx = self.ctx
         tmo = self._probe_timeout()
-        n = len(tr._probes)
+        n = len(ctx.probes)
         live = [k for k in range(n) if self.in_ekf[k] and self.last_seen[k] is not None
                 and t - self.last_seen[k] <= tmo]
         if not live:
@@ -195,24 +229,24 @@ class Filter:
                 P[i, i] = P[i + 1, i + 1] = 1e4
                 P[i + 2, i + 2] = P[i + 3, i + 3] = self.v_prior()
                 x[i + 2] = x[i + 3] = 0.0
-                tr.gate.pending[k] = []
-                tr._alarm(t, "probe", (tr._probes[k],), f"probe {tr._probes[k]} lost: no sample for "
+                self.gate.drop_pending(k)
+                ctx.alarm(t, "probe", (ctx.probes[k],), f"probe {ctx.probes[k]} lost: no sample for "
                                                         f"{t - self.last_seen[k]:.0f} s, tracking goes on without it")
 
     def probe_back(self, j, t):
         """A lost probe reports again: its old cells are dropped (it may come back with an
         offset), it re-enters the filter from its first bin."""
-        tr = self.tr
+        ctx = self.ctx
         self.lost[j] = False
-        tr._win.drop_probe(j)
-        tr._det.forget_probe(j)
-        tr._alarm(t, "probe", (tr._probes[j],), f"probe {tr._probes[j]} back: re-initialised from its new samples")
+        self.win.drop_probe(j)
+        self.det.forget_probe(j)
+        ctx.alarm(t, "probe", (ctx.probes[j],), f"probe {ctx.probes[j]} back: re-initialised from its new samples")
 
     # ------------------------------------------------------------------ the filter
 
     def _init_filter(self, tb, rows):
-        tr = self.tr
-        n = len(tr._probes)
+        sigma2 = self.ctx.sigma2
+        n = len(self.ctx.probes)
         self.ekf = FastEKF(n)
         x = np.zeros(4 * n + 2)
         P = np.zeros((4 * n + 2, 4 * n + 2))
@@ -221,7 +255,7 @@ class Filter:
             if j in rows:
                 _, _, re, im = rows[j]
                 x[i], x[i + 1] = re, im
-                P[i, i] = P[i + 1, i + 1] = tr._sigma2(j) / (2 * rows[j][0])
+                P[i, i] = P[i + 1, i + 1] = sigma2(j) / (2 * rows[j][0])
                 self.in_ekf[j] = True
             else:
                 P[i, i] = P[i + 1, i + 1] = 1e4
@@ -230,7 +264,7 @@ class Filter:
         self.ekf.x, self.ekf.P = x, P
         self.frozen = True
         self.t_x = tb
-        tr.regime.start(tb, self.nbins)
+        self.regime.start(tb, self.nbins)
 
     def v_prior(self):
         """Variance of a velocity component with no information: (1 um/s)^2."""
@@ -239,7 +273,7 @@ class Filter:
     def _augment(self, new, rows):
         """Add probes seen for the first time (their p from this bin, v unknown)."""
         old = self.ekf
-        n = len(self.tr._probes)
+        n = len(self.ctx.probes)
         m_old = old.x.size
         n_old = (m_old - 2) // 4
         x = np.zeros(4 * n + 2)
@@ -263,16 +297,16 @@ class Filter:
             # the prediction of a new probe is its first bin (its p is otherwise unknown)
             x[i], x[i + 1] = re, im
             self.in_ekf[j] = True
-        self.tr.regime.reg["rows_at_refit"] = 0
+        self.regime.request_refit()
 
     def _Q(self, dt):
         """Process noise (the diagonal of Q): the configured random walks, plus a random
         walk of the positions whose variance over a refit block equals the slow misfit of
         the last refit (a vector the model does not describe is followed instead of being
         gated out)."""
-        cfg = self.tr.config
+        cfg = self.ctx.config
         Q = np.zeros(self.ekf.x.size)
-        reg = self.tr.regime.reg
+        reg = self.regime.record()
         q = reg.get("q_walk") if reg is not None else None
         for j in range(self.ekf.n):
             qj = cfg.q_centre_um**2 + (q[j] if q and j < len(q) else 0.0)
@@ -289,12 +323,12 @@ class Filter:
             self.t_x = t
 
     def _update(self, tb, rows, speed=None):
-        tr = self.tr
+        sigma2 = self.ctx.sigma2
         ekf = self.ekf
         probes = sorted(rows)
         deltas = [rows[j][1] - tb for j in probes]
         z, Rd = [], []
-        st = tr.regime.spd
+        st = self.regime.spd
         st = st if st.active and speed is not None else None
         for j in probes:
             n, _, re, im = rows[j]
@@ -302,18 +336,18 @@ class Filter:
                 c = st.correction(j, speed)
                 re, im = re - c.real, im - c.imag
             z += (re, im)
-            r = tr._sigma2(j) / (2 * n)  # R: sigma^2 / (2 n) per component
+            r = sigma2(j) / (2 * n)  # R: sigma^2 / (2 n) per component
             Rd += (r, r)
         ekf.update(np.array(z, float), probes, deltas, np.array(Rd))
         P = ekf.P
         ekf.P = 0.5 * (P + P.T)
         if not self.frozen:
             self._clip_lambda()
-        tr._det.push_arrays(np.array(probes), np.array(whiten(ekf.y, ekf.S)))
+        self.det.push_arrays(np.array(probes), np.array(whiten(ekf.y, ekf.S)))
 
     def _clip_lambda(self):
         x = self.ekf.x
-        cfg = self.tr.config
+        cfg = self.ctx.config
         x[-2] = min(max(x.item(-2), -cfg.alpha_max), cfg.alpha_grow_max)
         x[-1] = min(max(x.item(-1), -cfg.omega_max), cfg.omega_max)
 
@@ -325,8 +359,9 @@ class Filter:
                 "dt_typ": self.dt_typ, "nbins": self.nbins, "gap": None if self.gap is None else list(self.gap)}
 
     @classmethod
-    def from_dict(cls, tr, d: dict) -> "Filter":
-        f = cls(tr, len(d["in_ekf"]))
+    def from_dict(cls, d: dict, ctx, *stages) -> "Filter":
+        """Restore; ``ctx`` and ``stages`` as for the constructor (then :meth:`wire`)."""
+        f = cls(ctx, len(d["in_ekf"]), *stages)
         f.ekf = None if d["ekf"] is None else ekf_from_dict(d["ekf"])
         f.in_ekf, f.t_x, f.frozen = list(d["in_ekf"]), d["t_x"], d["frozen"]
         f.last_seen, f.lost = list(d["last_seen"]), list(d["lost"])

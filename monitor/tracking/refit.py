@@ -46,7 +46,8 @@ class RefitScheduler:
     window : :class:`~monitor.tracking.window.Window`
         Row times (read only).
     filt : :class:`~monitor.tracking.filtering.Filter`
-        Bin count, lambda of the running filter; its x and P are restarted from the fit.
+        Bin count, lambda of the running filter; its x and P are restarted from the fit
+        (:meth:`~monitor.tracking.filtering.Filter.restart`).
     states : :class:`~monitor.tracking.states.StateMachine`
         State, thresholds and confirmed period (read only).
     change : :class:`~monitor.tracking.change.ChangeTest`
@@ -290,8 +291,7 @@ def restart_from_drift(flt, drift):
             xn[i + 2 : i + 4] = 0.0
     xn[-2:] = 0.0
     Pn[-2, -2] = Pn[-1, -1] = _TINY_VAR
-    flt.ekf.x, flt.ekf.P = xn, _psd(Pn)
-    flt.frozen = True
+    flt.restart(xn, _psd(Pn), frozen=True)
 
 
 def restart_from_fit(flt, fit, omega_max):
@@ -352,5 +352,4 @@ def restart_from_fit(flt, fit, omega_max):
             Pn[i : i + 2, i : i + 2] = np.eye(2) * C[2 * j, 2 * j].real / 2
         xn[i + 2 : i + 4] = 0.0
         Pn[i + 2, i + 2] = Pn[i + 3, i + 3] = flt.v_prior()
-    flt.ekf.x, flt.ekf.P = xn, _psd(Pn)
-    flt.frozen = False
+    flt.restart(xn, _psd(Pn), frozen=False)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import bisect
 import math
+from types import MappingProxyType
 
 import numpy as np
 
@@ -41,8 +42,11 @@ def new_regime(t_start, nbins, k0=0, fresh=True):
     ``prev_sign``, ``misfit_um2``, ``q_walk``); :class:`~monitor.tracking.change.ChangeTest`
     the dating (``split_waits``, ``split_at``, ``split_retry``); :class:`Regime` the
     departure hold (``dep_hold``) and the assessment the limit alarm (``limit_alarm``).
-    The gate, the filter and the tracker write ``rows_at_refit`` (0: refit at the next
-    bin), ``hints``, ``search`` and ``gaps``.
+    The other stages read it only through :meth:`Regime.record` (a read-only view) and
+    change it only through :class:`Regime`'s methods: ``request_refit`` (the gate and the
+    filter: ``rows_at_refit`` = 0, a hint), ``hint`` of the scheduler (a machine event:
+    ``hints``, ``search``), ``add_gap`` (the filter: ``gaps``) and ``mark_limit_alarm``
+    (the assessment).
     """
     return {
         "t_start": float(t_start),  # first bin time of the regime
@@ -181,7 +185,7 @@ class Regimes:
         self.reg["gaps"] = gaps
         self.det.reset()
         # the filter restarts from its current positions with unknown velocities
-        x, P = flt.ekf.x, flt.ekf.P
+        x, P = flt.ekf.x.copy(), flt.ekf.P.copy(order="K")
         n = flt.ekf.n
         for j in range(n):
             i = 4 * j
@@ -195,7 +199,7 @@ class Regimes:
         P[:, -2:] = 0.0
         P[-2, -2] = P[-1, -1] = _TINY_VAR
         x[-2:] = 0.0
-        flt.frozen = True
+        flt.restart(x, P, frozen=True)
 
     def window_arrays(self, t_from):
         """(T, Z, W, rows) of the rows from t_from on (W = n / sigma^2, 0 for empty cells)."""
@@ -234,29 +238,39 @@ class Regime:
     (``scheduler``) and :class:`~monitor.tracking.change.ChangeTest` (``change``), and
     decides after each bin (:meth:`after_bin`) on departures and refits, from the change
     detector's test, the gate's forced departure and a change dated at the last row.
-    The names the other stages use are kept here: ``reg``, ``start``, ``trim_window``,
-    ``window_s``, ``regime_bins``, ``last_gap_end``, ``add_gap``, ``gap_time``, ``new_regime_at``,
-    ``window_arrays``, ``speed_columns`` (the regimes); ``spd``, ``refit_due``, ``refit``
-    (the scheduler); ``flags`` (the change test).
+    What the other stages use is here: the record read only (:meth:`record`,
+    :meth:`omega`) and the few writes they make to it (:meth:`request_refit`,
+    :meth:`mark_limit_alarm`); ``start``, ``trim_window``, ``window_s``, ``regime_bins``,
+    ``last_gap_end``, ``add_gap``, ``gap_time``, ``new_regime_at``, ``window_arrays``,
+    ``speed_columns`` (the regimes); ``spd``, ``refit_due``, ``refit`` (the scheduler);
+    ``flags`` (the change test).
 
-    It holds the tracker ``tr``: :meth:`after_bin` is the wiring between the change
-    detector, the gate (its forced departure, which it clears), the three stages and the
-    assessment (``tr.assess._detect``, ``_check_limit``), all of which the tracker
-    composes; the three stages themselves get only the stages and functions they use.
-    The checkpoint is the three stages' dicts in one: ``{"reg", "speed_term", "flags"}``
-    (the layout of ``spiralwatch.tracker/4``).
+    Parameters
+    ----------
+    ctx : :class:`~monitor.tracking.tracker.TrackerContext`
+        Configuration, probe names, noise variance, whether the noise is known, the
+        counters (refits, departures) and alarms.
+    window, filt, detector, states
+        The window, the filter, the change detector and the state machine of the segment,
+        which the three stages share (see their parameters).
+    d : dict, optional
+        A :meth:`to_dict` to restore the three stages from.
+
+    :meth:`wire` gives the two stages :meth:`after_bin` hands on to, built after it: the
+    gate (its forced departure, taken here) and the assessment (``detect`` after a refit,
+    ``check_limit`` otherwise). The checkpoint is the three stages' dicts in one:
+    ``{"reg", "speed_term", "flags"}`` (the layout of ``spiralwatch.tracker/4``).
     """
 
-    def __init__(self, tr, d: dict | None = None):
-        """The three stages, fresh or restored from ``d`` (a :meth:`to_dict`), on the
-        tracker's current filter, window, detector and state machine."""
-        self.tr = tr
-        change_args = (tr.config, tr._sm._chi2, tr._alarm, tr._probes)
+    def __init__(self, ctx, window, filt, detector, states, d: dict | None = None):
+        cfg = ctx.config
+        self.ctx, self.win, self.filt, self.det, self.sm = ctx, window, filt, detector, states
+        self.gate = self.assess = None  # wire()
+        change_args = (cfg, states._chi2, ctx.alarm, ctx.probes)
         self.change = ChangeTest(*change_args) if d is None else ChangeTest.from_dict(d, *change_args)
-        reg_args = (tr.config, tr._win, tr.filter, tr._det, tr._sm, tr._sigma2, tr._probes)
+        reg_args = (cfg, window, filt, detector, states, ctx.sigma2, ctx.probes)
         self.regimes = Regimes(*reg_args) if d is None else Regimes.from_dict(d, *reg_args)
-        sched_args = (tr.config, self.regimes, tr._win, tr.filter, tr._sm, self.change, tr._sigma2, tr._noise_ready,
-                      tr._count)
+        sched_args = (cfg, self.regimes, window, filt, states, self.change, ctx.sigma2, ctx.noise_ready, ctx.count)
         self.scheduler = RefitScheduler(*sched_args) if d is None else RefitScheduler.from_dict(d, *sched_args)
         r, s = self.regimes, self.scheduler
         # the names the gate, the filter, the assessment and the tracker call (bound once)
@@ -266,14 +280,43 @@ class Regime:
         self.new_regime_at, self.window_arrays, self.speed_columns = r.new_regime_at, r.window_arrays, r.speed_columns
         self.refit_due, self.refit = s.refit_due, s.refit
 
+    def wire(self, gate, assess):
+        """The stages :meth:`after_bin` hands on to (built after this one): the gate, the assessment."""
+        self.gate, self.assess = gate, assess
+
     @property
     def reg(self):
-        """The regime record (:attr:`Regimes.reg`)."""
+        """The regime record (:attr:`Regimes.reg`; the stages read it through :meth:`record`)."""
         return self.regimes.reg
 
     @reg.setter
     def reg(self, value):
         self.regimes.reg = value
+
+    def record(self):
+        """The regime record, read only (a view of :func:`new_regime`'s dict), or None
+        before the filter starts."""
+        reg = self.regimes.reg
+        return None if reg is None else MappingProxyType(reg)
+
+    def omega(self):
+        """omega (rad/s) of the last refit of a moving regime, or None (none, or omega = 0)."""
+        reg = self.regimes.reg
+        if reg is not None and reg["moving"] and reg["lam"] is not None and reg["lam"][1] != 0:
+            return reg["lam"][1]
+        return None
+
+    def request_refit(self, hint=None):
+        """Refit at the next bin (a probe entered the filter, or got a new centre at ``hint``,
+        s, which becomes a candidate onset)."""
+        reg = self.regimes.reg
+        reg["rows_at_refit"] = 0
+        if hint is not None:
+            reg["hints"].append(hint)
+
+    def mark_limit_alarm(self):
+        """The limit alarm of this regime is raised (once per regime)."""
+        self.regimes.reg["limit_alarm"] = True
 
     @property
     def spd(self):
@@ -293,32 +336,31 @@ class Regime:
         misfit guard, or the change test's date); otherwise the schedule may refit. A refit
         hands the evidence to the assessment (the state machine); else a confirmed spiral's
         forecast is checked against the limit."""
-        tr = self.tr
-        flt = tr.filter
+        flt, win, det = self.filt, self.win, self.det
         reg = self.regimes.reg
         if reg is None:
             return
         if refitted:
-            tr.assess._detect()
+            self.assess.detect()
             return
-        dep, back = tr._det.test()
+        dep, back = det.test()
         t_c = None
         if dep:  # the change is about ``back`` bins ago
-            t_c = max(tr._win.t[-1] - back * (flt.dt_typ or tr._bin_s), reg["t_start"])
+            t_c = max(win.t[-1] - back * (flt.dt_typ or self.regimes.bin_s), reg["t_start"])
         if dep and flt.nbins < reg.get("dep_hold", -1):
             dep = False  # a departure was just handled: let the data accumulate a little
-        if tr.gate.forced_departure is not None:
+        t_f = self.gate.take_forced_departure()
+        if t_f is not None:
             dep = True
-            t_c = tr.gate.forced_departure if t_c is None else min(t_c, tr.gate.forced_departure)
-            tr.gate.forced_departure = None
+            t_c = t_f if t_c is None else min(t_c, t_f)
         if reg.get("split_retry") is not None:  # a change dated at the last row: look again now
             dep = True
             t_c = reg["split_retry"] if t_c is None else min(t_c, reg["split_retry"])
             reg["split_retry"] = None
         if dep:
-            tr._counts["departures"] += 1
-            tr._det.reset()
-            post = len(tr._win.t) - bisect.bisect_left(tr._win.t, reg["onset"])
+            self.ctx.count("departures")
+            det.reset()
+            post = len(win.t) - bisect.bisect_left(win.t, reg["onset"])
             # a model known not to fit makes non-white innovations: look again later
             reg["dep_hold"] = flt.nbins + max(4, int((0.25 if reg["moving"] and reg.get("inflated") else 0.05) * post))
             if reg["moving"]:
@@ -340,13 +382,13 @@ class Regime:
         elif self.refit_due():
             refitted = self.refit("schedule")
         if refitted:
-            tr.assess._detect()
-        elif tr._sm.state == CONFIRMED:
-            tr.assess._check_limit()
+            self.assess.detect()
+        elif self.sm.state == CONFIRMED:
+            self.assess.check_limit()
 
     def _split_time(self, t_c):
         """The change test on the refit of this bin (:meth:`ChangeTest.split_time`)."""
-        return self.change.split_time(t_c, self.scheduler.take_fit(), self.regimes.reg, self.tr._win.t)
+        return self.change.split_time(t_c, self.scheduler.take_fit(), self.regimes.reg, self.win.t)
 
     # ------------------------------------------------------------------ checkpoint
 
@@ -354,7 +396,7 @@ class Regime:
         return {**self.regimes.to_dict(), **self.scheduler.to_dict(), **self.change.to_dict()}
 
     @classmethod
-    def from_dict(cls, tr, d: dict) -> "Regime":
-        """Restore from :meth:`to_dict`; the tracker's filter, window, detector and state
-        machine must be restored first (the stages hold them)."""
-        return cls(tr, d)
+    def from_dict(cls, d: dict, ctx, window, filt, detector, states) -> "Regime":
+        """Restore from :meth:`to_dict` on the restored filter, window, detector and state
+        machine (the stages hold them); then :meth:`wire`."""
+        return cls(ctx, window, filt, detector, states, d)

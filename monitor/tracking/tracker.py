@@ -67,6 +67,56 @@ __all__ = ["Alarm", "Forecast", "SpiralEstimate", "SpiralTracker", "TrackerConfi
 _MAX_ALARMS = 10000
 
 
+class TrackerContext:
+    """The tracker's interface to its stages: all a stage may ask of the tracker that composes it.
+
+    The configuration (``config``), the probe names in state order (``probes``: the
+    tracker's list, which grows in place), the time of the last valid sample
+    (``t_last``), the steady-speed segment (``segment``: its ``id``, ``speed_rpm`` and
+    ``t_start``, or None; read only) and its counts (``segment_counts()``: samples,
+    outliers, rejected, a copy), the noise variance of probe j (``sigma2(j)``, um^2) and
+    whether the tests may run (``noise_ready()``), the counters (``count(key)``;
+    ``outliers(j, k)`` adds k outliers of probe j), alarms (``alarm(t, kind, probes,
+    reason)``), ``touch()`` (the state changed: the next estimate is rebuilt) and the
+    current ``estimate()``. The stages hold it as ``ctx`` and are given the other stages
+    they use explicitly; none reads a field of the tracker (tests/test_architecture.py).
+    """
+
+    __slots__ = ("_tr", "config", "sigma2", "noise_ready", "count", "alarm", "touch")
+
+    def __init__(self, tr):
+        self._tr = tr
+        self.config = tr.config
+        # the tracker's methods, bound once: as cheap to call as on the tracker
+        self.sigma2, self.noise_ready, self.count, self.alarm, self.touch = (
+            tr._sigma2, tr._noise_ready, tr._count, tr._alarm, tr._touch)
+
+    @property
+    def probes(self) -> list:
+        return self._tr._probes
+
+    @property
+    def t_last(self):
+        return self._tr._t_last
+
+    @property
+    def segment(self):
+        return self._tr._seg
+
+    def segment_counts(self) -> dict:
+        return dict(self._tr._seg_counts)
+
+    def outliers(self, j, k):
+        """k (may be negative: held samples that became data) more outliers of probe j."""
+        tr = self._tr
+        tr._outl[j] += k
+        tr._counts["outliers"] += k
+        tr._seg_counts["outliers"] += k
+
+    def estimate(self):
+        return self._tr.estimate
+
+
 class SpiralTracker:
     """Streaming spiral tracker for the probes of one machine section.
 
@@ -78,7 +128,8 @@ class SpiralTracker:
     checkpoint the whole state exactly (JSON-serialisable, bounded in size), ``clone``
     copies it, ``reset`` forgets everything but the configuration.
 
-    The stages (docs/tracker.md, "The stages"), each with its own state: ``_ne`` noise,
+    The stages (docs/tracker.md, "The stages"), each with its own state, given the other
+    stages they use and the tracker's :class:`TrackerContext` (``_ctx``): ``_ne`` noise,
     ``_pq`` probe quality, ``gate`` (:class:`~monitor.tracking.gate.Gate`), ``_binr`` and
     ``_win`` the open bin and the window, ``filter``
     (:class:`~monitor.tracking.filtering.Filter`), ``_det`` the change detector,
@@ -100,6 +151,7 @@ class SpiralTracker:
         self._noise2 = cfg.noise_um**2 if cfg.noise_um is not None else None
         # the noise floor (_sigma2): (0.5 floor_pp)^2 + (|position| radians(floor_deg))^2
         self._floor_c, self._floor_ph = (0.5 * cfg.noise_floor_um_pp) ** 2, math.radians(cfg.phase_noise_floor_deg)
+        self._ctx = TrackerContext(self)
         self.reset()
 
     # ------------------------------------------------------------------ lifecycle
@@ -127,23 +179,32 @@ class SpiralTracker:
         n = len(self._probes)
         self._binr = Binner(self._bin_s)
         self._win = Window(self._bin_s)
-        self.filter = Filter(self, n)
-        self.gate = Gate(self, n)
         self._sm = StateMachine(self.config)
         self._det = ChangeDetector(self.config.change_probability, n)
-        self.regime = Regime(self)  # after the filter, window, detector and state machine it holds
         self._seg_counts = {"samples": 0, "outliers": 0, "rejected": 0}
-        self.assess = Assessor(self)
         self._lc = LimitCycle()  # growth over the last turn of a confirmed spiral, its limit cycle
+        self._compose()
+
+    def _compose(self, st=None):
+        """The stages that hold others, on the ones built before (the bin, window, detector,
+        state machine, limit cycle, quality): fresh, or restored from the checkpoint's
+        stage dicts ``st``; then wired to the stages built after them."""
+        ctx, n = self._ctx, len(self._probes)
+        f_args = (self._binr, self._win, self._det, self._sm, self._lc)
+        self.filter = flt = Filter(ctx, n, *f_args) if st is None else Filter.from_dict(st["filter"], ctx, *f_args)
+        r_args = (ctx, self._win, flt, self._det, self._sm)
+        self.regime = rg = Regime(*r_args) if st is None else Regime.from_dict(st["regime"], *r_args)
+        g_args = (flt, rg, self._pq, self._binr, self._win, self._det)
+        self.gate = Gate(ctx, n, *g_args) if st is None else Gate.from_dict(st["gate"], ctx, *g_args)
+        a_args = (ctx, flt, rg, self._win, self._sm, self._lc)
+        self.assess = Assessor(*a_args) if st is None else Assessor.from_dict(st["assess"], *a_args)
+        flt.wire(self.gate, rg, self.assess)
+        rg.wire(self.gate, self.assess)
 
     def _touch(self):
         """The state changed: the next estimate is rebuilt, with the counts as of now."""
         self._version += 1
-        a = self.assess
-        a.snap = dict(self._seg_counts)
-        ekf = self.filter.ekf
-        n = ekf.n if ekf is not None else 0
-        a.snap_noise = [math.sqrt(self._sigma2(j)) for j in range(n)]  # the estimate's noise, as of now
+        self.assess.snapshot()
 
     def _config_dict(self):
         d = self._thr_cache.get("config")  # the configuration is frozen: its dict once
@@ -334,8 +395,9 @@ class SpiralTracker:
         return bool(js) and all(self._ne.ready(j) for j in js) and sum(self._ne.count(j) for j in js) >= 16
 
     def _count(self, key):
-        """Increment the counter ``key`` (the refit scheduler counts its refits)."""
-        self._counts[key] += 1
+        """Increment the counter ``key`` (the stages count refits, departures, gaps, steps, restarts)."""
+        c = self._counts
+        c[key] = c.get(key, 0) + 1
 
     def _alarm(self, t, kind, probes, reason):
         self._touch()
@@ -386,15 +448,12 @@ class SpiralTracker:
         tr._segments = [estimate_from_dict(s) for s in d["segments"]]
         tr._ne = NoiseEstimator.from_dict(st["noise"])
         tr._pq = ProbeQuality.from_dict(st["quality"])
-        tr.gate = Gate.from_dict(tr, st["gate"])
         tr._binr = Binner.from_dict(st["bin"])
         tr._win = Window.from_dict(st["window"])
-        tr.filter = Filter.from_dict(tr, st["filter"])
         tr._det = ChangeDetector.from_dict(st["detector"])
         tr._sm = StateMachine.from_dict(tr.config, st["states"])
-        tr.regime = Regime.from_dict(tr, st["regime"])  # holds the filter, window, detector, state machine
         tr._lc = LimitCycle.from_dict(st["limit_cycle"])
-        tr.assess = Assessor.from_dict(tr, st["assess"])
+        tr._compose(st)  # the filter, regime, gate and assessment, on the stages above
         if tr.filter.ekf is not None:
             tr.gate.refresh()
         return tr
