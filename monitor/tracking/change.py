@@ -35,7 +35,7 @@ class ChangeTest:
         ``change_probability``, ``alpha_max``, ``alpha_grow_max``, ``omega_max``,
         ``max_period_s``, ``p_suspect`` and the bin width.
     chi2 : callable (p, dof) -> float
-        Upper chi2 quantile (the state machine's cached one).
+        Upper chi2 quantile (memoised, :func:`monitor.tracking.regime.chi2_isf`).
     alarm : callable (t, kind, probes, reason)
         Raises a tracker alarm (the ``data`` alarm of :meth:`check_directions`).
     probes : list of str

@@ -13,10 +13,12 @@ decides, after each bin, on departures and refits. docs/tracker.md gives the rul
 from __future__ import annotations
 
 import bisect
+import functools
 import math
 from types import MappingProxyType
 
 import numpy as np
+from scipy.stats import chi2 as _chi2
 
 from .change import ChangeTest
 from .checkpoint import copy_json
@@ -25,6 +27,12 @@ from .speedterm import speed_design
 from .states import CONFIRMED, STEADY
 
 __all__ = ["Regime", "Regimes", "new_regime", "_TINY_VAR"]
+
+
+@functools.lru_cache(maxsize=256)
+def chi2_isf(p, dof):
+    """Upper chi2 quantile with ``dof`` degrees of freedom at probability p (memoised)."""
+    return float(_chi2.isf(p, dof))
 
 
 def new_regime(t_start, nbins, k0=0, fresh=True):
@@ -266,7 +274,7 @@ class Regime:
         cfg = ctx.config
         self.ctx, self.win, self.filt, self.det, self.sm = ctx, window, filt, detector, states
         self.gate = self.assess = None  # wire()
-        change_args = (cfg, states._chi2, ctx.alarm, ctx.probes)
+        change_args = (cfg, chi2_isf, ctx.alarm, ctx.probes)
         self.change = ChangeTest(*change_args) if d is None else ChangeTest.from_dict(d, *change_args)
         reg_args = (cfg, window, filt, detector, states, ctx.sigma2, ctx.probes)
         self.regimes = Regimes(*reg_args) if d is None else Regimes.from_dict(d, *reg_args)
