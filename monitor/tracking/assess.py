@@ -297,7 +297,8 @@ class Assessor:
         """Growth from turn to turn and the limit cycle (:mod:`monitor.tracking.limitcycle`)."""
         om = abs(self.filt.ekf.x[-1]) if not self.filt.frozen else 0.0
         per = 2 * math.pi / om if om else (self.held.period_s if self.held is not None else math.nan)
-        self.lc.assess(self.filt.t_x, self.filt.ekf.n, per, kg=self._growth_quantile(), tol=self.config.limit_circle_tol)
+        flt = self.filt
+        self.lc.assess(flt.t_x, flt.ekf.n, per, kg=self._growth_quantile(), tol=self.config.limit_circle_tol)
 
     def _growth_quantile(self):
         return _quantile(self.config.growth_confidence)
@@ -386,9 +387,9 @@ class Assessor:
         srt = np.sort(best_t)  # inf (never within the horizon) sorts last; quantiles by rank
         q = [float(srt[min(int(round(f * (D - 1))), D - 1)]) for f in (0.05, 0.5, 0.95)]
         j0 = int(best_probe[0]) if best_probe[0] >= 0 else int(np.bincount(best_probe[best_probe >= 0]).argmax())
-        self.forecast = {"limit": float(cfg.amplitude_limit_um_pp), "probe": self.ctx.probes[j0], "t_s": _num(t + float(q[1])),
-                          "t_lo_s": _num(t + float(q[0])), "t_hi_s": _num(t + float(q[2])),
-                          "p": float(np.mean(np.isfinite(best_t))), "t_from": t, "horizon": H}
+        self.forecast = {"limit": float(cfg.amplitude_limit_um_pp), "probe": self.ctx.probes[j0],
+                         "t_s": _num(t + float(q[1])), "t_lo_s": _num(t + float(q[0])), "t_hi_s": _num(t + float(q[2])),
+                         "p": float(np.mean(np.isfinite(best_t))), "t_from": t, "horizon": H}
 
     # ------------------------------------------------------------------ estimate and alarms
 

@@ -82,7 +82,7 @@ class TrackerContext:
     they use explicitly; none reads a field of the tracker (tests/test_architecture.py).
     """
 
-    __slots__ = ("_tr", "config", "sigma2", "noise_ready", "count", "alarm", "touch")
+    __slots__ = ("_tr", "alarm", "config", "count", "noise_ready", "sigma2", "touch")
 
     def __init__(self, tr):
         self._tr = tr
