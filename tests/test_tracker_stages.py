@@ -325,6 +325,23 @@ def test_gate_round_trip():
     assert g2.d2(0, t, c[0] + 1.0) == tr.gate.d2(0, t, c[0] + 1.0)
 
 
+def test_stages_read_the_regime_record_read_only_and_restart_the_filter_through_one_method():
+    tr, c, _ = _steady_tracker()
+    rec = tr.regime.record()
+    assert dict(rec) == tr.regime.reg and rec["misfit_um2"] is tr.regime.reg["misfit_um2"]
+    with pytest.raises(TypeError):
+        rec["moving"] = True  # a view: the gate, filter and assessment cannot write the record
+    tr.regime.request_refit(hint=123.0)
+    assert tr.regime.reg["rows_at_refit"] == 0 and tr.regime.reg["hints"][-1] == 123.0
+    f = tr.filter
+    x, P = f.ekf.x.copy(), f.ekf.P.copy()
+    x[0] += 1.0
+    f.restart(x, P, frozen=False)
+    assert f.ekf.x is x and f.ekf.P is P and not f.frozen
+    tr.gate.forced_departure = 5.0
+    assert tr.gate.take_forced_departure() == 5.0 and tr.gate.take_forced_departure() is None
+
+
 def test_filter_predicts_across_a_dropout_and_restarts_only_after_the_longest_period():
     tr, c, rng = _steady_tracker()
     f = tr.filter
