@@ -297,10 +297,6 @@ class Regime:
         """The regime record (:attr:`Regimes.reg`; the stages read it through :meth:`record`)."""
         return self.regimes.reg
 
-    @reg.setter
-    def reg(self, value):
-        self.regimes.reg = value
-
     def record(self):
         """The regime record, read only (a view of :func:`new_regime`'s dict), or None
         before the filter starts."""
