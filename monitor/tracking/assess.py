@@ -24,7 +24,8 @@ from .checkpoint import copy_json
 from .results import Forecast, SpiralEstimate, _fi, _num, _ro, _ro_own, estimate_from_dict
 from .limitcycle import LIMIT_CYCLE
 from .batch import fit_window, lambda_grid, screen
-from .states import CONFIRMED, STEADY, DeferredPostGap, Evidence, PostGap
+from .circularity import counter_rotation_lr
+from .states import CONFIRMED, STEADY, Deferred, DeferredPostGap, Evidence, PostGap
 
 
 _INDICES = {}
@@ -120,6 +121,14 @@ def _rotating_arrays(x, P, n, corr, noise, in_ekf, t_x, onset):
                 rotating_um=_ro_own(rot), rotating_std_um=_ro_own(rstd), b_um=_ro_own(rot * shift),
                 b_std_um=_ro_own(rstd * abs(shift)), noise_um=_ro_own(np.array(noise)),
                 rotating_chi2=_rotating_chi2(x, P, in_ekf, n)[0])
+
+
+def _circularity(last_fit):
+    """(lr, k) of the circularity test on a refit's (fit, T, Z, W, X), the ratio divided by
+    the fit's misfit inflation as z is."""
+    fit, T, Z, W, X = last_fit
+    lr, k = counter_rotation_lr(T, Z, W, fit.onset, fit.lam, X)
+    return lr / max(fit.inflation, 1.0), k
 
 
 def post_gap_test(T, Z, W, lam, cfg, X=None) -> PostGap:
@@ -260,16 +269,19 @@ class Assessor:
         if self.sm.state == CONFIRMED and self.sm.confirmed_period:
             om_ref = max(om_ref, 2 * math.pi / self.sm.confirmed_period)
         post = self._post_gap(om_ref) if reg["moving"] else None
+        lf = self.regime.last_fit() if reg["moving"] and not self.filt.frozen else None
+        circ = Deferred(lambda: _circularity(lf)) if lf is not None else None
         P = self.filt.ekf.P
         ev = Evidence(t=t, z=z_w, chi=chi, k=k, omega=om, omega_std=math.sqrt(max(P[-1, -1], 0.0)),
                       alpha=float(self.filt.ekf.x[-2]), alpha_std=math.sqrt(max(P[-2, -2], 0.0)),
                       turned=turned, moving=reg["moving"], adequate=reg["adequate"], prev_sign=reg.get("prev_sign", 0),
                       noise_ready=self.ctx.noise_ready(), age_s=t - reg["t_start"],
-                      data_s=t - max(reg["t_start"], self.regime.last_gap_end()), speed_moved_rpm=moved, post=post)
+                      data_s=t - max(reg["t_start"], self.regime.last_gap_end()), speed_moved_rpm=moved, post=post, circ=circ)
         was = self.sm.state
         out, forecast = self.sm.step(ev)
-        if post is not None:
-            post.expire()  # what it was made of changes from here on
+        for d in (post, circ):
+            if d is not None:
+                d.expire()  # what it was made of changes from here on
         if forecast:
             self._update_forecast()
         if self.sm.state == STEADY:

@@ -80,6 +80,7 @@ class RefitScheduler:
         self.bin_s = config.bin
         self.spd = SpeedTerm()  # the vector's dependence on the speed (last refit), per segment
         self.fit_cache = None  # (fit, T, Z, W, X) of the last moving refit; transient, used within one bin
+        self.last_fit = None  # the same for the state machine's circularity test (not taken); transient
 
     def hint(self, t):
         """A candidate onset at t (s), a machine event's time: the next moving refit searches
@@ -134,7 +135,7 @@ class RefitScheduler:
         flt = self.filt
         cfg = self.config
         reg = self.regimes.reg
-        self.fit_cache = None
+        self.fit_cache = self.last_fit = None
         n_rows = len(self.win.t)
         K_all = n_rows - bisect.bisect_left(self.win.t, reg["t_start"] - 1e-9)
         reg["rows_at_refit"] = self.regimes.regime_bins()
@@ -246,7 +247,7 @@ class RefitScheduler:
         flt = self.filt
         reg = self.regimes.reg
         X = des[0] if des is not None else None
-        self.fit_cache = (fit, T, Z, W, X)
+        self.fit_cache = self.last_fit = (fit, T, Z, W, X)
         self.spd = SpeedTerm.from_fit(des[1], des[2], fit.d_x) if des is not None else SpeedTerm()
         reg["prev_sign"] = reg.get("sign", 0)
         reg["sign"] = 1 if fit.lam.imag > 0 else -1

@@ -303,6 +303,10 @@ class Regime:
         reg = self.regimes.reg
         return None if reg is None else MappingProxyType(reg)
 
+    def last_fit(self):
+        """(fit, T, Z, W, X) of this bin's moving refit, or None (no refit, or a steady one)."""
+        return self.scheduler.last_fit
+
     def omega(self):
         """omega (rad/s) of the last refit of a moving regime, or None (none, or omega = 0)."""
         reg = self.regimes.reg

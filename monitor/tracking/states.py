@@ -6,9 +6,10 @@ the alarms of its transitions. Its rules (docs/tracker.md, "Detection states"):
 * ``rotation suspected``: z >= k_s and sum_j |r_j|^2 / var(r_j) >= chi2_(2n)(p_s), with
   at least 1/16 turn *observed* (dropouts do not count) and a period <= 2 x max_period,
   the noise known, the speed steady over the stretch (a vector that turns because
-  the speed changes, through a resonance, is not a hot spot), and a rotation that does
-  not decay faster than ``min_growth_per_turn`` beyond doubt (an exponential approach on a
-  slightly curved path is not a spiral);
+  the speed changes, through a resonance, is not a hot spot), a rotation that does not
+  decay faster than ``min_growth_per_turn`` beyond doubt (an exponential approach on a
+  slightly curved path is not a spiral), and circular on every probe (a line oscillation
+  is not: :mod:`monitor.tracking.circularity`; not tested again once confirmed);
 * ``spiral confirmed``: the same with k_c and p_c, at least ``min_turn_confirm`` turn
   observed, slow misfit <= ``max_misfit``, the same direction at the previous refit, a
   period compatible with the configured range;
@@ -51,26 +52,33 @@ class PostGap:
         return self.sign * omega > 0 and abs(self.omega - omega) <= 3.0 * math.hypot(self.omega_std, omega_std)
 
 
-class DeferredPostGap:
-    """A :class:`PostGap` computed when first read, by ``compute()`` (two fits of the rows
-    after the dropout): the state machine reads it only when its other conditions hold.
-    ``compute`` reads the tracker as it is: the value must be read before the tracker
-    changes (:meth:`StateMachine.step` reads it, then the tracker calls :meth:`expire`)."""
+class Deferred:
+    """A value computed when first read, by ``compute()``: the state machine reads it only
+    when its other conditions hold. ``compute`` reads the tracker as it is: the value must be
+    read before the tracker changes (:meth:`StateMachine.step` reads it, then the tracker
+    calls :meth:`expire`)."""
 
     __slots__ = ("_compute", "_value")
 
     def __init__(self, compute):
         self._compute, self._value = compute, None
 
-    def value(self) -> PostGap:
+    def value(self):
         if self._value is None:
             if self._compute is None:
-                raise RuntimeError("a post-dropout test read after the state it was made of changed")
+                raise RuntimeError("a deferred test read after the state it was made of changed")
             self._value, self._compute = self._compute(), None
         return self._value
 
     def expire(self):
         self._compute = None
+
+
+class DeferredPostGap(Deferred):
+    """A :class:`PostGap` computed when first read (two fits of the rows after the dropout),
+    its attributes read through."""
+
+    __slots__ = ()
 
     def __getattr__(self, name):  # z, sign, omega, omega_std, agrees: those of the value
         if name.startswith("_"):
@@ -89,7 +97,9 @@ class Evidence:
     : the noise is known; age_s : time since the regime started; data_s : time with data
     since the regime start or the last dropout, whichever is later; speed_moved_rpm :
     change of the speed over the stretch tested (0 when steady); post : the test on the
-    data after the last dropout that could hide 1/8 turn alone, or None.
+    data after the last dropout that could hide 1/8 turn alone, or None; circ : (lr, k) of the
+    circularity test (:func:`~monitor.tracking.circularity.counter_rotation_lr`, divided by
+    the fit's inflation), possibly deferred, or None.
     """
 
     t: float
@@ -109,6 +119,7 @@ class Evidence:
     post: PostGap | DeferredPostGap | None = None
     alpha: float = 0.0
     alpha_std: float = 0.0
+    circ: Deferred | tuple | None = None
 
 
 class StateMachine:
@@ -152,7 +163,8 @@ class StateMachine:
         # read last, only when the other conditions hold (a DeferredPostGap is computed then)
         suspect = (ready and z >= k_s and ev.chi >= self._chi2(cfg.p_suspect, 2 * ev.k)
                    and (ev.post is None or self.state == CONFIRMED
-                        or (ev.post.z >= k_s and ev.post.agrees(ev.omega, ev.omega_std))))
+                        or (ev.post.z >= k_s and ev.post.agrees(ev.omega, ev.omega_std)))
+                   and (self.state == CONFIRMED or self.circular(ev)))
         in_range = (om + 1.96 * ev.omega_std >= 2 * math.pi / cfg.max_period_s
                     and om - 1.96 * ev.omega_std <= 2 * math.pi / cfg.min_period_s)
         confirm = (suspect and ev.adequate and z >= k_c and ev.chi >= self._chi2(cfg.p_confirm, 2 * ev.k)
@@ -207,6 +219,15 @@ class StateMachine:
                     out.append(("ended", f"spiral ended: the vector no longer turns (likelihood-ratio z = "
                                          f"{ev.z:.1f}, {ev.data_s / 60:.0f} min of data without rotation)"))
         return out, forecast
+
+    def circular(self, ev: Evidence) -> bool:
+        """The rotation is circular on every probe: the circularity test's ratio (chi2, 2 k
+        dof) is below its quantile at ``p_suspect``. A vector oscillating along a line fails
+        it. A confirmed spiral is not tested again (a change of its shape never ends it)."""
+        if ev.circ is None:
+            return True
+        lr, k = ev.circ.value() if isinstance(ev.circ, Deferred) else ev.circ
+        return k == 0 or lr <= self._chi2(self.cfg.p_suspect, 2 * k)
 
     def _gap_holds(self, ev: Evidence) -> bool:
         """A suspicion whose rotation the regime's fit still shows (z >= 0.75 k_s) holds while
