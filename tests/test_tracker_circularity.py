@@ -9,7 +9,8 @@ from scipy.stats import chi2
 
 from monitor.tracking.circularity import counter_rotation_lr
 from monitor.tracking.config import TrackerConfig
-from monitor.tracking.states import CONFIRMED, STEADY, Deferred, Evidence, StateMachine
+from monitor.tracking.states import CONFIRMED, STEADY, Deferred, StateMachine
+from test_tracker_stages import _ev
 
 P_S = 1800.0  # s
 LAM = complex(math.log(0.8) / P_S, 2 * math.pi / P_S)  # forward, decaying to 0.8 per turn
@@ -86,27 +87,20 @@ def test_only_the_rows_after_a_dropout_that_could_hide_an_eighth_turn_count():
     assert k == 3 and lr < chi2.isf(1e-4, 6), lr
 
 
-def _ev(**kw):
-    base = dict(t=0.0, z=8.0, chi=200.0, k=3, omega=2 * math.pi / 1800, omega_std=1e-4, turned=1.5, moving=True,
-                adequate=True, prev_sign=1, noise_ready=True, age_s=3000.0, data_s=3000.0)
-    base.update(kw)
-    return Evidence(**base)
-
-
 def test_the_state_machine_raises_no_rotation_alarm_on_a_non_circular_rotation():
     cfg = TrackerConfig()
     q = chi2.isf(cfg.p_suspect, 6)
     sm = StateMachine(cfg)
-    assert sm.step(_ev(circ=(q * 1.01, 3)))[0] == [] and sm.state == STEADY
+    assert sm.step(_ev(k=3, circ=(q * 1.01, 3)))[0] == [] and sm.state == STEADY
     calls = []
     deferred = Deferred(lambda: calls.append(1) or (q * 0.99, 3))
-    out, _ = sm.step(_ev(circ=deferred))
+    out, _ = sm.step(_ev(k=3, circ=deferred))
     assert [k for k, _ in out] == ["suspected", "confirmed"] and calls == [1]
     # a confirmed spiral is not tested again: its shape changing never ends it
-    out, _ = sm.step(_ev(circ=(10 * q, 3)))
+    out, _ = sm.step(_ev(k=3, circ=(10 * q, 3)))
     assert out == [] and sm.state == CONFIRMED
     # not read when the other conditions fail
     sm2 = StateMachine(cfg)
     never = Deferred(lambda: calls.append(2) or (0.0, 3))
-    sm2.step(_ev(z=1.0, circ=never))
+    sm2.step(_ev(k=3, z=1.0, circ=never))
     assert calls == [1] and sm2.state == STEADY
