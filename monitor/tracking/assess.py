@@ -269,7 +269,9 @@ class Assessor:
         if self.sm.state == CONFIRMED and self.sm.confirmed_period:
             om_ref = max(om_ref, 2 * math.pi / self.sm.confirmed_period)
         post = self._post_gap(om_ref) if reg["moving"] else None
-        lf = self.regime.last_fit() if reg["moving"] and not self.filt.frozen else None
+        # the circularity test guards regimes without a dropout that could hide 1/8 turn (after
+        # one, the fit may be an alias across it and the post-dropout test is the guard)
+        lf = self.regime.last_fit() if reg["moving"] and not self.filt.frozen and post is None else None
         circ = Deferred(lambda: _circularity(lf)) if lf is not None else None
         P = self.filt.ekf.P
         ev = Evidence(t=t, z=z_w, chi=chi, k=k, omega=om, omega_std=math.sqrt(max(P[-1, -1], 0.0)),

@@ -44,8 +44,8 @@ def counter_rotation_lr(T, Z, W, onset: float, lam: complex, X=None, min_cells: 
     X : ndarray (K, q) or None
         Real speed columns of the fit (:mod:`monitor.tracking.speedterm`), one value per row.
     min_cells : int
-        Probes with fewer cells (after their last dropout that could hide 1/8 turn at
-        Im(lam)) are left out.
+        Probes with fewer cells (after their last dropout after the onset that could hide
+        1/8 turn at Im(lam)) are left out.
 
     Returns
     -------
@@ -57,7 +57,9 @@ def counter_rotation_lr(T, Z, W, onset: float, lam: complex, X=None, min_cells: 
     om = abs(lam.imag)
     for j in range(Z.shape[1]):
         m = np.flatnonzero(W[:, j] > 0)
-        hole = np.flatnonzero(om * np.diff(T[m, j]) >= np.pi / 4)
+        t = T[m, j]
+        # a dropout after the onset that could hide 1/8 turn (before the onset the vector is steady)
+        hole = np.flatnonzero(om * (t[1:] - np.maximum(t[:-1], onset)) >= np.pi / 4)
         if hole.size:
             m = m[hole[-1] + 1:]
         if m.size < min_cells:
