@@ -27,7 +27,7 @@ Two independent solvers:
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import scipy.linalg as sla
@@ -470,33 +470,120 @@ def _thermal_reduced(system, speed, inputs, prob=None):
     for g, v in zip(guesses, vecs.T):
         lam, x, it, r = _newton_eig(prob, g, q, pw, k, x0=v)
         lams.append(lam), xs.append(x), its.append(it), res.append(r)
-    lams = np.array(lams)
-    X = np.array(xs)
+    lams, X = np.array(lams), np.array(xs)
+    diag = {"method": "reduced"}
+    groups = _duplicates(lams, X, speed)
+    if groups:
+        found = [complex(lams[g[0]]) for g in groups]
+        note = ""
+        try:
+            lams, X, info = _resolve_clusters(prob, lams, X, groups, q, pw, k)
+            diag.update(info)
+            left = bool(_duplicates(lams, X, speed))
+        except SolverError as err:
+            left, note = True, f" ({err})"
+        if left:  # Newton from each start, then the linearisation there, found too few roots
+            why = (f"{sum(map(len, groups))} starts converged to {'; '.join(f'{l:.9g}' for l in found)} "
+                   f"1/s and the linearised problem there did not separate them{note}")
+            return _dense_fallback(system, speed, inputs, why)
+    x_rot = np.array([prob.E(l)[2] @ x for l, x in zip(lams, X)])
+    diag.update({
+        "newton_iterations": int(max(its)),
+        "residual": float(max(res)),
+        "factorizations": int(prob.factorizations - f0),
+    })
+    return _finish(system, speed, lams, X, x_rot, inputs, diag, prob)
+
+
+def _duplicates(lams, X, speed):
+    """Groups (index lists, >= 2) of modes that are one root found more than once: equal
+    eigenvalues (to 1e-9 max(1, W)) with parallel eigenvectors. A multiple eigenvalue with
+    independent vectors is not one (its partners are added to the group's cluster later)."""
+    close = np.abs(lams[:, None] - lams[None, :]) < 1e-9 * max(1.0, speed)
+    U = X / np.linalg.norm(X, axis=1, keepdims=True)
+    same = close & (np.abs(U.conj() @ U.T) > 0.99)
+    groups, seen = [], set()
     for i in range(len(lams)):
-        for j in range(i):
-            close = abs(lams[i] - lams[j]) < 1e-9 * max(1.0, speed)
-            same = abs(np.vdot(X[i], X[j])) > 0.99 * np.linalg.norm(X[i]) * np.linalg.norm(X[j])
-            if close and same:  # a double eigenvalue has independent vectors; this is one root found twice
-                raise SolverError(
-                    f"two thermal modes converged to the same eigenvalue {lams[i]:.9g} 1/s at "
-                    f"W={speed:.6g} rad/s (machine {system.name!r}); the dense reference solver handles this case"
-                )
-    x_rot = np.array([prob.E(l)[2] @ x for l, x in zip(lams, xs)])
-    return _finish(
-        system,
-        speed,
-        lams,
-        np.array(xs),
-        x_rot,
-        inputs,
-        {
-            "method": "reduced",
-            "newton_iterations": int(max(its)),
-            "residual": float(max(res)),
-            "factorizations": int(prob.factorizations - f0),
-        },
-        prob,
-    )
+        if i in seen:
+            continue
+        g = [j for j in range(len(lams)) if same[i, j] and j not in seen]
+        seen.update(g)
+        if len(g) > 1:
+            groups.append(g)
+    return groups
+
+
+def _resolve_clusters(prob, lams, X, groups, q, pw, k, maxit=3):
+    """Replace the modes of each duplicate group by the roots of F linearised at the group.
+
+    Several hot spots with (nearly) the same thermal eigenvalue (a heat ratio far below
+    any threshold, h <~ 1e-8, or hot spots with equal loop gains) give a cluster of c
+    roots whose eigenvectors F(lam) does not separate in double precision, so Newton from
+    every start picks the same one. The cluster's c roots are the c eigenvalues mu nearest
+    0 of the linearised problem (F(s) + mu F'(s)) x = 0 at the cluster centre s (exact up
+    to |F''| max |lam_i - s|^2), accepted when every root's error estimate
+    |F(lam_i) x_i| / |F'(lam_i) x_i| is at most Newton's tolerance 1e-12 max(1, W), else
+    linearised again at their centre. c counts the group and the other modes within
+    1e-9 max(1, W) of it (a multiple root's independent vectors); the linearised
+    eigenvalue nearest to a mode found outside the cluster is that mode, not the
+    cluster's. Roots that do not settle so (no tight cluster: two starts went to one
+    simple root) are refined one by one by Newton from the roots and vectors of the last
+    linearisation, which separates them.
+
+    Returns
+    -------
+    lams, X, info
+        The modes with each cluster replaced; info: ``cluster_modes`` (replaced),
+        ``cluster_error`` (largest accepted error estimate, 1/s), ``cluster_newton``
+        (modes refined by Newton instead).
+    """
+    W = prob.speed
+    lams, X = lams.copy(), X.copy()
+    tol = 1e-12 * max(1.0, W)  # as _newton_eig's step
+    info = {"cluster_modes": 0, "cluster_error": 0.0, "cluster_newton": 0}
+    for g in groups:
+        c = [i for i in range(len(lams)) if np.min(np.abs(lams[i] - lams[g])) < 1e-9 * max(1.0, W)]
+        s = complex(np.mean(lams[c]))
+        for _ in range(maxit):
+            F, dF = prob.F(s, q, pw, k)
+            mu, V = sla.eig(F, -dF)
+            dist = np.where(np.isfinite(mu), np.abs(mu), np.inf)
+            for r in np.delete(lams, c):  # a root found from another start is not the cluster's
+                j = int(np.argmin(np.abs(s + mu - r)))
+                if abs(s + mu[j] - r) < abs(r - s):
+                    dist[j] = np.inf
+            pick = np.argsort(dist)[: len(c)]
+            roots, V = s + mu[pick], V[:, pick] / np.linalg.norm(V[:, pick], axis=0)
+            err = 0.0
+            for r, v in zip(roots, V.T):
+                Fr, dFr = prob.F(r, q, pw, k)
+                err = max(err, np.linalg.norm(Fr @ v) / np.linalg.norm(dFr @ v))
+            if err <= tol:
+                info["cluster_error"] = max(info["cluster_error"], float(err))
+                break
+            s = complex(np.mean(roots))
+        else:
+            refined = [_newton_eig(prob, r, q, pw, k, x0=v) for r, v in zip(roots, V.T)]
+            roots = np.array([o[0] for o in refined])
+            V = np.array([o[1] / np.linalg.norm(o[1]) for o in refined]).T
+            info["cluster_newton"] += len(c)
+        lams[c], X[c] = roots, V.T
+        info["cluster_modes"] += len(c)
+    return lams, X, info
+
+
+def _dense_fallback(system, speed, inputs, why):
+    """The dense Eq. 8 reference at this speed when the reduced iteration cannot separate
+    the thermal roots (reported: diagnostics ``fallback``); SolverError when the machine is
+    too large for it."""
+    try:
+        out = _thermal_dense(system, speed, inputs)
+    except ModelError as err:
+        raise SolverError(
+            f"thermal modes of hot spots {[h.hotspot for h in inputs]} at W={speed:.6g} rad/s "
+            f"(machine {system.name!r}): {why}; the dense fallback is not possible: {err}"
+        ) from err
+    return replace(out, diagnostics={**out.diagnostics, "fallback": f"dense: {why}"})
 
 
 def thermal_modes(system: RotorSystem, speed: float, inputs, method: str = "reduced") -> ThermalModes:

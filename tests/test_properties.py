@@ -40,7 +40,9 @@ thermal eigenvalue is off by up to kappa eps, kappa its normwise condition numbe
 that pencil. On the ``@example`` of that test (three thermal modes within 0.08 rad/s
 at 737 rad/s, kappa 1e10) the dense one was 1.3e-8 from the eigenvalue refined with
 long-double residuals, the reduced 9e-16; three Newton steps on the unscaled pencil,
-whose residual is accurate entry by entry, bring the dense one to 2e-15.
+whose residual is accurate entry by entry, bring the dense one to 2e-15. The second
+``@example`` (h = 1e-200: the three modes equal to round-off) made the reduced solver raise
+"two thermal modes converged to the same eigenvalue" (tests/test_thermal_clusters.py).
 
 Runtime: ``SPIRALWATCH_PROPERTY_EXAMPLES`` examples per property (default 12, about
 30 s in all on a free core); no shrinking (a failure prints the machine drawn as it
@@ -215,6 +217,7 @@ THERMAL_CLUSTER = {
 @given(params=machines(), speed=st.floats(50.0, 1000.0), mech=st.sampled_from(tuple(MECHANISMS)),
        h=st.floats(0.0, 5.0), q=st.floats(1e-4, 1e-2))
 @example(params=THERMAL_CLUSTER, speed=737.408329351704, mech="acceleration", h=1 / 3, q=0.009821130881505151)
+@example(params=THERMAL_CLUSTER, speed=737.408329351704, mech="velocity", h=1e-200, q=0.009821130881505151)
 def test_thermal_reduced_equal_dense(tmp_path_factory, params, speed, mech, h, q):
     system = _system(tmp_path_factory, params)
     inputs = shared_heat_ratio(system, speed, mech, h, q)
