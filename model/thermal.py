@@ -413,6 +413,7 @@ def _small_eig(F, target=None):
 
 
 def _newton_eig(prob: ReducedProblem, lam0, q, pw, k, x0=None, tol=None, maxit=30):
+    """Newton for F(lam) x = 0 from (lam0, x0): (lam, x, iterations, |mu| residual, last step)."""
     W = prob.speed
     tol = tol if tol is not None else 1e-12 * max(1.0, W)
     lam, x = complex(lam0), x0
@@ -423,9 +424,9 @@ def _newton_eig(prob: ReducedProblem, lam0, q, pw, k, x0=None, tol=None, maxit=3
         step = mu / d
         lam -= step
         if abs(step) < tol:
-            return lam, x, it, abs(mu)
+            return lam, x, it, abs(mu), abs(step)
     if abs(step) < 1e3 * tol:  # stalled at the round-off floor
-        return lam, x, maxit, abs(mu)
+        return lam, x, maxit, abs(mu), abs(step)
     raise SolverError(
         f"thermal eigenvalue did not converge at W={W:.6g} rad/s after {maxit} Newton steps "
         f"(last step {abs(step):.3g} 1/s, machine {prob.system.name!r})"
@@ -466,25 +467,19 @@ def _thermal_reduced(system, speed, inputs, prob=None):
         x_rot = np.array([prob.E(l, derivative=False)[2] @ x for l, x in zip(lams, xs)])
         return _finish(system, speed, lams, xs, x_rot, inputs, {"method": "reduced", "exact": "p = 0"}, prob)
     guesses, vecs = _initial_guesses(prob, q, pw, k)
-    lams, xs, its, res = [], [], [], []
-    for g, v in zip(guesses, vecs.T):
-        lam, x, it, r = _newton_eig(prob, g, q, pw, k, x0=v)
-        lams.append(lam), xs.append(x), its.append(it), res.append(r)
-    lams, X = np.array(lams), np.array(xs)
+    out = [_newton_eig(prob, g, q, pw, k, x0=v) for g, v in zip(guesses, vecs.T)]
+    lams, X = np.array([o[0] for o in out]), np.array([o[1] for o in out])
+    its, res, steps = ([o[i] for o in out] for i in (2, 3, 4))
     diag = {"method": "reduced"}
-    groups = _duplicates(lams, X, speed)
+    groups = _duplicates(lams, X, steps, speed)
     if groups:
-        found = [complex(lams[g[0]]) for g in groups]
-        note = ""
         try:
-            lams, X, info = _resolve_clusters(prob, lams, X, groups, q, pw, k)
+            lams, X, steps, info = _resolve_clusters(prob, lams, X, steps, groups, guesses, q, pw, k)
             diag.update(info)
-            left = bool(_duplicates(lams, X, speed))
         except SolverError as err:
-            left, note = True, f" ({err})"
-        if left:  # Newton from each start, then the linearisation there, found too few roots
-            why = (f"{sum(map(len, groups))} starts converged to {'; '.join(f'{l:.9g}' for l in found)} "
-                   f"1/s and the linearised problem there did not separate them{note}")
+            found = "; ".join(f"{lams[g[0]]:.9g}" for g in groups)
+            why = (f"{sum(map(len, groups))} starts converged to {found} 1/s and neither the linearised "
+                   f"problem there nor deflated Newton separated them ({err})")
             return _dense_fallback(system, speed, inputs, why)
     x_rot = np.array([prob.E(l)[2] @ x for l, x in zip(lams, X)])
     diag.update({
@@ -495,11 +490,16 @@ def _thermal_reduced(system, speed, inputs, prob=None):
     return _finish(system, speed, lams, X, x_rot, inputs, diag, prob)
 
 
-def _duplicates(lams, X, speed):
-    """Groups (index lists, >= 2) of modes that are one root found more than once: equal
-    eigenvalues (to 1e-9 max(1, W)) with parallel eigenvectors. A multiple eigenvalue with
-    independent vectors is not one (its partners are added to the group's cluster later)."""
-    close = np.abs(lams[:, None] - lams[None, :]) < 1e-9 * max(1.0, speed)
+def _duplicates(lams, X, steps, speed):
+    """Groups (index lists, >= 2) of modes that are one root found more than once: eigenvalues
+    that differ by no more than twice their last Newton steps (their error bound) plus
+    1e-13 max(1, W), with parallel eigenvectors. Distinct roots, however close, differ by
+    more; a multiple eigenvalue has independent vectors (its partners join the cluster in
+    :func:`_resolve_clusters`)."""
+    steps = np.asarray(steps, float)
+    close = np.abs(lams[:, None] - lams[None, :]) <= 2 * (steps[:, None] + steps[None, :]) + 1e-13 * max(1.0, speed)
+    if np.count_nonzero(close) == len(lams):  # only the diagonal: the common case
+        return []
     U = X / np.linalg.norm(X, axis=1, keepdims=True)
     same = close & (np.abs(U.conj() @ U.T) > 0.99)
     groups, seen = [], set()
@@ -513,7 +513,7 @@ def _duplicates(lams, X, speed):
     return groups
 
 
-def _resolve_clusters(prob, lams, X, groups, q, pw, k, maxit=3):
+def _resolve_clusters(prob, lams, X, steps, groups, guesses, q, pw, k):
     """Replace the modes of each duplicate group by the roots of F linearised at the group.
 
     Several hot spots with (nearly) the same thermal eigenvalue (a heat ratio far below
@@ -521,55 +521,93 @@ def _resolve_clusters(prob, lams, X, groups, q, pw, k, maxit=3):
     roots whose eigenvectors F(lam) does not separate in double precision, so Newton from
     every start picks the same one. The cluster's c roots are the c eigenvalues mu nearest
     0 of the linearised problem (F(s) + mu F'(s)) x = 0 at the cluster centre s (exact up
-    to |F''| max |lam_i - s|^2), accepted when every root's error estimate
-    |F(lam_i) x_i| / |F'(lam_i) x_i| is at most Newton's tolerance 1e-12 max(1, W), else
-    linearised again at their centre. c counts the group and the other modes within
-    1e-9 max(1, W) of it (a multiple root's independent vectors); the linearised
-    eigenvalue nearest to a mode found outside the cluster is that mode, not the
-    cluster's. Roots that do not settle so (no tight cluster: two starts went to one
-    simple root) are refined one by one by Newton from the roots and vectors of the last
-    linearisation, which separates them.
+    to |F''| max |lam_i - s|^2; :func:`_linearised_roots`), accepted when every root's
+    error estimate |F(lam_i) x_i| / |F'(lam_i) x_i| is at most Newton's tolerance
+    1e-12 max(1, W). c counts the group and the other modes within 1e-9 max(1, W) of it
+    (a multiple root's independent vectors); roots found from other starts are skipped.
+    When the linearisation is not that accurate (no tight cluster: two starts went to one
+    simple root, e.g. a start spoiled by a rotor mode next to iW), the group's other modes
+    are found by Newton on det F with the roots already found divided out
+    (:func:`_deflated_newton`) from their own starts ``guesses``, else from the roots of
+    the problem linearised at the group's root.
 
     Returns
     -------
-    lams, X, info
-        The modes with each cluster replaced; info: ``cluster_modes`` (replaced),
-        ``cluster_error`` (largest accepted error estimate, 1/s), ``cluster_newton``
-        (modes refined by Newton instead).
+    lams, X, steps, info
+        The modes with each cluster replaced, their error estimates; info:
+        ``cluster_modes`` (replaced), ``cluster_error`` (largest accepted error estimate,
+        1/s), ``deflated_modes`` (found by deflated Newton).
     """
     W = prob.speed
-    lams, X = lams.copy(), X.copy()
+    lams, X, steps = lams.copy(), X.copy(), np.array(steps, float)
     tol = 1e-12 * max(1.0, W)  # as _newton_eig's step
-    info = {"cluster_modes": 0, "cluster_error": 0.0, "cluster_newton": 0}
+    info = {"cluster_modes": 0, "cluster_error": 0.0, "deflated_modes": 0}
     for g in groups:
         c = [i for i in range(len(lams)) if np.min(np.abs(lams[i] - lams[g])) < 1e-9 * max(1.0, W)]
-        s = complex(np.mean(lams[c]))
+        out = [i for i in range(len(lams)) if i not in c]
+        got = _linearised_roots(prob, complex(np.mean(lams[c])), len(c), lams[out], X[out], q, pw, k, tol)
+        if got is not None:
+            lams[c], X[c], steps[c] = got
+            info["cluster_modes"] += len(c)
+            info["cluster_error"] = max(info["cluster_error"], float(max(got[2])))
+            continue
+        F, dF = prob.F(lams[g[0]], q, pw, k)
+        mu = sla.eigvals(F, -dF)
+        near = lams[g[0]] + mu[np.argsort(np.where(np.isfinite(mu), np.abs(mu), np.inf))]
+        for n, j in enumerate(g[1:], 1):
+            known = np.delete(lams, g[n:])  # the group's root once, and every other mode
+            lams[j], X[j], steps[j] = _deflated_newton(prob, [guesses[j], *near], known, q, pw, k, tol)
+            info["deflated_modes"] += 1
+    return lams, X, steps, info
+
+
+def _linearised_roots(prob, s, c, others, Xo, q, pw, k, tol):
+    """The c roots of F nearest s from (F(s) + mu F'(s)) x = 0, each verified by its error
+    estimate |F(lam) x| / |F'(lam) x| <= tol, skipping the roots ``others`` found already
+    (within 1e-9 max(1, W), parallel vectors). None if a candidate fails."""
+    F, dF = prob.F(s, q, pw, k)
+    mu, V = sla.eig(F, -dF)
+    order = np.argsort(np.where(np.isfinite(mu), np.abs(mu), np.inf))
+    Uo = Xo / np.linalg.norm(Xo, axis=1, keepdims=True) if len(Xo) else Xo
+    lams, vecs, errs = [], [], []
+    for i in order[: c + len(others)]:
+        lam, v = s + mu[i], V[:, i] / np.linalg.norm(V[:, i])
+        Fr, dFr = prob.F(lam, q, pw, k)
+        err = np.linalg.norm(Fr @ v) / np.linalg.norm(dFr @ v)
+        if not err <= tol:
+            return None
+        known = (np.abs(others - lam) < 1e-9 * max(1.0, prob.speed)) & (np.abs(Uo.conj() @ v) > 0.99)
+        if not np.any(known):
+            lams.append(lam), vecs.append(v), errs.append(err)
+            if len(lams) == c:
+                return np.array(lams), np.array(vecs), np.array(errs)
+    return None
+
+
+def _deflated_newton(prob, starts, known, q, pw, k, tol, maxit=40):
+    """A root of det F(lam) other than ``known``: Newton on f(lam) = det F(lam) / prod (lam - r),
+    r in ``known``, whose step is 1 / (tr(F^-1 F') - sum 1 / (lam - r)), from the first of
+    ``starts`` that is 1e-9 max(1, W) or more from every known root (nearer, the two terms
+    cancel) and converges. Returns (lam, x, last step), x the right singular vector of
+    F(lam)'s smallest singular value."""
+    far = 1e-9 * max(1.0, prob.speed)
+    tried = []
+    for lam0 in starts:
+        if not np.isfinite(lam0) or np.min(np.abs(lam0 - known), initial=np.inf) < far or len(tried) == 3:
+            continue
+        tried.append(lam0)
+        lam = complex(lam0)
         for _ in range(maxit):
-            F, dF = prob.F(s, q, pw, k)
-            mu, V = sla.eig(F, -dF)
-            dist = np.where(np.isfinite(mu), np.abs(mu), np.inf)
-            for r in np.delete(lams, c):  # a root found from another start is not the cluster's
-                j = int(np.argmin(np.abs(s + mu - r)))
-                if abs(s + mu[j] - r) < abs(r - s):
-                    dist[j] = np.inf
-            pick = np.argsort(dist)[: len(c)]
-            roots, V = s + mu[pick], V[:, pick] / np.linalg.norm(V[:, pick], axis=0)
-            err = 0.0
-            for r, v in zip(roots, V.T):
-                Fr, dFr = prob.F(r, q, pw, k)
-                err = max(err, np.linalg.norm(Fr @ v) / np.linalg.norm(dFr @ v))
-            if err <= tol:
-                info["cluster_error"] = max(info["cluster_error"], float(err))
+            F, dF = prob.F(lam, q, pw, k)
+            step = 1.0 / (np.trace(np.linalg.solve(F, dF)) - np.sum(1.0 / (lam - known)))
+            lam -= step
+            if not np.isfinite(lam) or abs(step) < tol:
                 break
-            s = complex(np.mean(roots))
-        else:
-            refined = [_newton_eig(prob, r, q, pw, k, x0=v) for r, v in zip(roots, V.T)]
-            roots = np.array([o[0] for o in refined])
-            V = np.array([o[1] / np.linalg.norm(o[1]) for o in refined]).T
-            info["cluster_newton"] += len(c)
-        lams[c], X[c] = roots, V.T
-        info["cluster_modes"] += len(c)
-    return lams, X, info
+        if np.isfinite(lam) and abs(step) < tol and np.min(np.abs(lam - known), initial=np.inf) >= far:
+            x = np.linalg.svd(prob.F(lam, q, pw, k)[0])[2][-1].conj()
+            return lam, x, abs(step)
+    raise SolverError(f"deflated Newton from {', '.join(f'{l:.9g}' for l in tried) or 'no start'} 1/s did not "
+                      f"converge to a root other than {', '.join(f'{l:.9g}' for l in known)} 1/s")
 
 
 def _dense_fallback(system, speed, inputs, why):

@@ -18,8 +18,8 @@ import model.system
 from model import load_machine
 from model.errors import SolverError
 from model.thermal import (
-    ReducedProblem, _dense_fallback, _duplicates, _prepare, _resolve_clusters, augmented_matrices,
-    shared_heat_ratio, thermal_modes,
+    ReducedProblem, _dense_fallback, _duplicates, _initial_guesses, _prepare, _resolve_clusters,
+    augmented_matrices, shared_heat_ratio, thermal_modes,
 )
 
 DATA = Path(__file__).parent / "data"
@@ -61,13 +61,13 @@ def test_one_simple_root_found_twice_is_separated(cluster3, mech, h):
     ref = thermal_modes(cluster3, W, inputs)
     _, _, _, q, p, k = _prepare(cluster3, inputs)
     prob = ReducedProblem(cluster3, W, ref.hotspots)
+    guesses = _initial_guesses(prob, q, p * W, k)[0]
     for i, j in [(0, 1), (1, 2), (2, 0), (1, 0), (2, 1), (0, 2)]:
         lams, X = np.array(ref.eigenvalues), np.array(ref.hotspot_shape)
         lams[j], X[j] = lams[i], X[i]
-        groups = _duplicates(lams, X, W)
+        groups = _duplicates(lams, X, np.zeros(3), W)
         assert groups == [sorted((i, j))]
-        got, Xg, _ = _resolve_clusters(prob, lams, X, groups, q, p * W, k)
-        assert _duplicates(got, Xg, W) == []
+        got, Xg, steps, _ = _resolve_clusters(prob, lams, X, np.zeros(3), groups, guesses, q, p * W, k)
         np.testing.assert_allclose(np.sort_complex(got), np.sort_complex(ref.eigenvalues), rtol=1e-12)
 
 
@@ -80,3 +80,22 @@ def test_dense_fallback_is_reported_and_too_large_is_an_honest_error(cluster3, m
     monkeypatch.setattr(model.system, "MAX_DENSE_ORDER", 10)
     with pytest.raises(SolverError, match=r"hot spots \['H0', 'H1', 'H2'\] at W=708.901 rad/s.*test reason"):
         _dense_fallback(cluster3, W, inputs, "test reason")
+
+
+@pytest.fixture(scope="module")
+def near_rotor_mode():
+    return load_machine(DATA / "thermal_near_rotor_mode.toml")
+
+
+@pytest.mark.parametrize("mech", ["displacement", "velocity", "acceleration"])
+@pytest.mark.parametrize("h", [2.0, 0.8175330557762696, 1e-11])
+def test_thermal_mode_next_to_a_rotor_mode(near_rotor_mode, mech, h):
+    """A lightly damped rotor mode 0.2 rad/s from iW (-0.189 + 254.110j at W = 254.004 rad/s)
+    spoils the start of one of the two thermal modes: Newton from it went to the other one
+    (found by the property test). With h = 1e-11 the two modes are 5e-12 1/s apart with
+    nearly parallel vectors (distinct roots, not one found twice)."""
+    W = 254.00430437232245
+    inputs = shared_heat_ratio(near_rotor_mode, W, mech, h, 0.01)
+    fast = thermal_modes(near_rotor_mode, W, inputs)
+    assert fast.diagnostics["method"] == "reduced" and "fallback" not in fast.diagnostics
+    np.testing.assert_allclose(np.sort_complex(fast.eigenvalues), _dense_refined(near_rotor_mode, W, inputs), rtol=1e-8)
