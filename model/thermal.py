@@ -22,7 +22,12 @@ Two independent solvers:
       F(lam) x_T = [(lam I + Q) - diag(p_j W lam^k_j) S H(lam) K_R T] x_T = 0,
       H(lam) = (lam^2 M + lam (D + W G) + K)^-1
 
-  solved by Newton's method for nonlinear eigenproblems, H applied by banded LU.
+  solved by Newton's method for nonlinear eigenproblems, H applied by banded LU, from
+  the roots of the problem linearised at iW. Where two starts reach one root (several
+  hot spots with nearly one eigenvalue, h <~ 1e-8; a start spoiled by a rotor mode next
+  to iW) the roots there come from the problem linearised at that root, or from Newton
+  on det F with the roots found divided out; failing both, from the dense reference at
+  that speed, reported in ``diagnostics["fallback"]`` (:func:`_resolve_clusters`).
 """
 
 from __future__ import annotations
@@ -113,7 +118,9 @@ class ThermalModes:
         G_k = 1 / h_j from (iW I + Q) x = h q i^k S H(iW) K_R T x. Threshold
         ~ 1 / Re G_k, forward where Im G_k > 0. NaN when mechanisms or q differ.
     diagnostics : dict
-        method, iterations, residual, factorisations, selection measure.
+        method, iterations, residual, factorisations, selection measure; for the reduced
+        solver ``cluster_modes``/``deflated_modes`` when starts met (see
+        :func:`_resolve_clusters`) and ``fallback`` when the dense reference answered.
     """
 
     speed_rad_s: float
@@ -467,7 +474,10 @@ def _thermal_reduced(system, speed, inputs, prob=None):
         x_rot = np.array([prob.E(l, derivative=False)[2] @ x for l, x in zip(lams, xs)])
         return _finish(system, speed, lams, xs, x_rot, inputs, {"method": "reduced", "exact": "p = 0"}, prob)
     guesses, vecs = _initial_guesses(prob, q, pw, k)
-    out = [_newton_eig(prob, g, q, pw, k, x0=v) for g, v in zip(guesses, vecs.T)]
+    try:
+        out = [_newton_eig(prob, g, q, pw, k, x0=v) for g, v in zip(guesses, vecs.T)]
+    except SolverError as err:
+        return _dense_fallback(system, speed, inputs, str(err))
     lams, X = np.array([o[0] for o in out]), np.array([o[1] for o in out])
     its, res, steps = ([o[i] for o in out] for i in (2, 3, 4))
     diag = {"method": "reduced"}
@@ -497,7 +507,8 @@ def _duplicates(lams, X, steps, speed):
     more; a multiple eigenvalue has independent vectors (its partners join the cluster in
     :func:`_resolve_clusters`)."""
     steps = np.asarray(steps, float)
-    close = np.abs(lams[:, None] - lams[None, :]) <= 2 * (steps[:, None] + steps[None, :]) + 1e-13 * max(1.0, speed)
+    bound = 2 * (steps[:, None] + steps[None, :]) + 1e-13 * max(1.0, speed)
+    close = np.abs(lams[:, None] - lams[None, :]) <= bound
     if np.count_nonzero(close) == len(lams):  # only the diagonal: the common case
         return []
     U = X / np.linalg.norm(X, axis=1, keepdims=True)
@@ -599,7 +610,10 @@ def _deflated_newton(prob, starts, known, q, pw, k, tol, maxit=40):
         lam = complex(lam0)
         for _ in range(maxit):
             F, dF = prob.F(lam, q, pw, k)
-            step = 1.0 / (np.trace(np.linalg.solve(F, dF)) - np.sum(1.0 / (lam - known)))
+            try:
+                step = 1.0 / (np.trace(np.linalg.solve(F, dF)) - np.sum(1.0 / (lam - known)))
+            except np.linalg.LinAlgError:  # F(lam) exactly singular: lam is a root
+                step = 0.0
             lam -= step
             if not np.isfinite(lam) or abs(step) < tol:
                 break
