@@ -55,7 +55,9 @@ def test_nearly_equal_modes_of_three_hot_spots_all_found(cluster3, W, mech, h):
 def test_one_simple_root_found_twice_is_separated(cluster3, mech, h):
     """Two starts that went to one simple root (a start-value failure; well-separated
     modes here, so it is forced): the linearisation at that root, skipping the root found
-    from the third start, or Newton from its roots, gives back all three modes."""
+    from the third start, or else deflated Newton (from the solver's starts, in its order,
+    so some lie on roots already known and are skipped, then from the roots linearised
+    there) gives back all three modes."""
     W = 708.9008298372161
     inputs = shared_heat_ratio(cluster3, W, mech, h, Q)
     ref = thermal_modes(cluster3, W, inputs)
