@@ -22,12 +22,17 @@ Two independent solvers:
       F(lam) x_T = [(lam I + Q) - diag(p_j W lam^k_j) S H(lam) K_R T] x_T = 0,
       H(lam) = (lam^2 M + lam (D + W G) + K)^-1
 
-  solved by Newton's method for nonlinear eigenproblems, H applied by banded LU.
+  solved by Newton's method for nonlinear eigenproblems, H applied by banded LU, from
+  the roots of the problem linearised at iW. Where two starts reach one root (several
+  hot spots with nearly one eigenvalue, h <~ 1e-8; a start spoiled by a rotor mode next
+  to iW) the roots there come from the problem linearised at that root, or from Newton
+  on det F with the roots found divided out; failing both, from the dense reference at
+  that speed, reported in ``diagnostics["fallback"]`` (:func:`_resolve_clusters`).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import scipy.linalg as sla
@@ -113,7 +118,9 @@ class ThermalModes:
         G_k = 1 / h_j from (iW I + Q) x = h q i^k S H(iW) K_R T x. Threshold
         ~ 1 / Re G_k, forward where Im G_k > 0. NaN when mechanisms or q differ.
     diagnostics : dict
-        method, iterations, residual, factorisations, selection measure.
+        method, iterations, residual, factorisations, selection measure; for the reduced
+        solver ``cluster_modes``/``deflated_modes`` when starts met (see
+        :func:`_resolve_clusters`) and ``fallback`` when the dense reference answered.
     """
 
     speed_rad_s: float
@@ -413,6 +420,7 @@ def _small_eig(F, target=None):
 
 
 def _newton_eig(prob: ReducedProblem, lam0, q, pw, k, x0=None, tol=None, maxit=30):
+    """Newton for F(lam) x = 0 from (lam0, x0): (lam, x, iterations, |mu| residual, last step)."""
     W = prob.speed
     tol = tol if tol is not None else 1e-12 * max(1.0, W)
     lam, x = complex(lam0), x0
@@ -423,9 +431,9 @@ def _newton_eig(prob: ReducedProblem, lam0, q, pw, k, x0=None, tol=None, maxit=3
         step = mu / d
         lam -= step
         if abs(step) < tol:
-            return lam, x, it, abs(mu)
+            return lam, x, it, abs(mu), abs(step)
     if abs(step) < 1e3 * tol:  # stalled at the round-off floor
-        return lam, x, maxit, abs(mu)
+        return lam, x, maxit, abs(mu), abs(step)
     raise SolverError(
         f"thermal eigenvalue did not converge at W={W:.6g} rad/s after {maxit} Newton steps "
         f"(last step {abs(step):.3g} 1/s, machine {prob.system.name!r})"
@@ -466,37 +474,168 @@ def _thermal_reduced(system, speed, inputs, prob=None):
         x_rot = np.array([prob.E(l, derivative=False)[2] @ x for l, x in zip(lams, xs)])
         return _finish(system, speed, lams, xs, x_rot, inputs, {"method": "reduced", "exact": "p = 0"}, prob)
     guesses, vecs = _initial_guesses(prob, q, pw, k)
-    lams, xs, its, res = [], [], [], []
-    for g, v in zip(guesses, vecs.T):
-        lam, x, it, r = _newton_eig(prob, g, q, pw, k, x0=v)
-        lams.append(lam), xs.append(x), its.append(it), res.append(r)
-    lams = np.array(lams)
-    X = np.array(xs)
+    try:
+        out = [_newton_eig(prob, g, q, pw, k, x0=v) for g, v in zip(guesses, vecs.T)]
+    except SolverError as err:
+        return _dense_fallback(system, speed, inputs, str(err))
+    lams, X = np.array([o[0] for o in out]), np.array([o[1] for o in out])
+    its, res, steps = ([o[i] for o in out] for i in (2, 3, 4))
+    diag = {"method": "reduced"}
+    groups = _duplicates(lams, X, steps, speed)
+    if groups:
+        try:
+            lams, X, steps, info = _resolve_clusters(prob, lams, X, steps, groups, guesses, q, pw, k)
+            diag.update(info)
+        except SolverError as err:
+            found = "; ".join(f"{lams[g[0]]:.9g}" for g in groups)
+            why = (f"{sum(map(len, groups))} starts converged to {found} 1/s and neither the linearised "
+                   f"problem there nor deflated Newton separated them ({err})")
+            return _dense_fallback(system, speed, inputs, why)
+    x_rot = np.array([prob.E(l)[2] @ x for l, x in zip(lams, X)])
+    diag.update({
+        "newton_iterations": int(max(its)),
+        "residual": float(max(res)),
+        "factorizations": int(prob.factorizations - f0),
+    })
+    return _finish(system, speed, lams, X, x_rot, inputs, diag, prob)
+
+
+def _duplicates(lams, X, steps, speed):
+    """Groups (index lists, >= 2) of modes that are one root found more than once: eigenvalues
+    that differ by no more than twice their last Newton steps (their error bound) plus
+    1e-13 max(1, W), with parallel eigenvectors. Distinct roots, however close, differ by
+    more; a multiple eigenvalue has independent vectors (its partners join the cluster in
+    :func:`_resolve_clusters`)."""
+    steps = np.asarray(steps, float)
+    bound = 2 * (steps[:, None] + steps[None, :]) + 1e-13 * max(1.0, speed)
+    close = np.abs(lams[:, None] - lams[None, :]) <= bound
+    if np.count_nonzero(close) == len(lams):  # only the diagonal: the common case
+        return []
+    U = X / np.linalg.norm(X, axis=1, keepdims=True)
+    same = close & (np.abs(U.conj() @ U.T) > 0.99)
+    groups, seen = [], set()
     for i in range(len(lams)):
-        for j in range(i):
-            close = abs(lams[i] - lams[j]) < 1e-9 * max(1.0, speed)
-            same = abs(np.vdot(X[i], X[j])) > 0.99 * np.linalg.norm(X[i]) * np.linalg.norm(X[j])
-            if close and same:  # a double eigenvalue has independent vectors; this is one root found twice
-                raise SolverError(
-                    f"two thermal modes converged to the same eigenvalue {lams[i]:.9g} 1/s at "
-                    f"W={speed:.6g} rad/s (machine {system.name!r}); the dense reference solver handles this case"
-                )
-    x_rot = np.array([prob.E(l)[2] @ x for l, x in zip(lams, xs)])
-    return _finish(
-        system,
-        speed,
-        lams,
-        np.array(xs),
-        x_rot,
-        inputs,
-        {
-            "method": "reduced",
-            "newton_iterations": int(max(its)),
-            "residual": float(max(res)),
-            "factorizations": int(prob.factorizations - f0),
-        },
-        prob,
-    )
+        if i in seen:
+            continue
+        g = [j for j in range(len(lams)) if same[i, j] and j not in seen]
+        seen.update(g)
+        if len(g) > 1:
+            groups.append(g)
+    return groups
+
+
+def _resolve_clusters(prob, lams, X, steps, groups, guesses, q, pw, k):
+    """Replace the modes of each duplicate group by the roots of F linearised at the group.
+
+    Several hot spots with (nearly) the same thermal eigenvalue (a heat ratio far below
+    any threshold, h <~ 1e-8, or hot spots with equal loop gains) give a cluster of c
+    roots whose eigenvectors F(lam) does not separate in double precision, so Newton from
+    every start picks the same one. The cluster's c roots are the c eigenvalues mu nearest
+    0 of the linearised problem (F(s) + mu F'(s)) x = 0 at the cluster centre s (exact up
+    to |F''| max |lam_i - s|^2; :func:`_linearised_roots`), accepted when every root's
+    error estimate |F(lam_i) x_i| / |F'(lam_i) x_i| is at most Newton's tolerance
+    1e-12 max(1, W). c counts the group and the other modes within 1e-9 max(1, W) of it
+    (a multiple root's independent vectors); roots found from other starts are skipped.
+    When the linearisation is not that accurate (no tight cluster: two starts went to one
+    simple root, e.g. a start spoiled by a rotor mode next to iW), the group's other modes
+    are found by Newton on det F with the roots already found divided out
+    (:func:`_deflated_newton`) from their own starts ``guesses``, else from the roots of
+    the problem linearised at the group's root.
+
+    Returns
+    -------
+    lams, X, steps, info
+        The modes with each cluster replaced, their error estimates; info:
+        ``cluster_modes`` (replaced), ``cluster_error`` (largest accepted error estimate,
+        1/s), ``deflated_modes`` (found by deflated Newton).
+    """
+    W = prob.speed
+    lams, X, steps = lams.copy(), X.copy(), np.array(steps, float)
+    tol = 1e-12 * max(1.0, W)  # as _newton_eig's step
+    info = {"cluster_modes": 0, "cluster_error": 0.0, "deflated_modes": 0}
+    for g in groups:
+        c = [i for i in range(len(lams)) if np.min(np.abs(lams[i] - lams[g])) < 1e-9 * max(1.0, W)]
+        out = [i for i in range(len(lams)) if i not in c]
+        got = _linearised_roots(prob, complex(np.mean(lams[c])), len(c), lams[out], X[out], q, pw, k, tol)
+        if got is not None:
+            lams[c], X[c], steps[c] = got
+            info["cluster_modes"] += len(c)
+            info["cluster_error"] = max(info["cluster_error"], float(max(got[2])))
+            continue
+        F, dF = prob.F(lams[g[0]], q, pw, k)
+        mu = sla.eigvals(F, -dF)
+        near = lams[g[0]] + mu[np.argsort(np.where(np.isfinite(mu), np.abs(mu), np.inf))]
+        for n, j in enumerate(g[1:], 1):
+            known = np.delete(lams, g[n:])  # the group's root once, and every other mode
+            lams[j], X[j], steps[j] = _deflated_newton(prob, [guesses[j], *near], known, q, pw, k, tol)
+            info["deflated_modes"] += 1
+    return lams, X, steps, info
+
+
+def _linearised_roots(prob, s, c, others, Xo, q, pw, k, tol):
+    """The c roots of F nearest s from (F(s) + mu F'(s)) x = 0, each verified by its error
+    estimate |F(lam) x| / |F'(lam) x| <= tol, skipping the roots ``others`` found already
+    (within 1e-9 max(1, W), parallel vectors). None if a candidate fails."""
+    F, dF = prob.F(s, q, pw, k)
+    mu, V = sla.eig(F, -dF)
+    order = np.argsort(np.where(np.isfinite(mu), np.abs(mu), np.inf))
+    Uo = Xo / np.linalg.norm(Xo, axis=1, keepdims=True) if len(Xo) else Xo
+    lams, vecs, errs = [], [], []
+    for i in order[: c + len(others)]:
+        lam, v = s + mu[i], V[:, i] / np.linalg.norm(V[:, i])
+        Fr, dFr = prob.F(lam, q, pw, k)
+        err = np.linalg.norm(Fr @ v) / np.linalg.norm(dFr @ v)
+        if not err <= tol:
+            return None
+        known = (np.abs(others - lam) < 1e-9 * max(1.0, prob.speed)) & (np.abs(Uo.conj() @ v) > 0.99)
+        if not np.any(known):
+            lams.append(lam), vecs.append(v), errs.append(err)
+            if len(lams) == c:
+                return np.array(lams), np.array(vecs), np.array(errs)
+    return None
+
+
+def _deflated_newton(prob, starts, known, q, pw, k, tol, maxit=40):
+    """A root of det F(lam) other than ``known``: Newton on f(lam) = det F(lam) / prod (lam - r),
+    r in ``known``, whose step is 1 / (tr(F^-1 F') - sum 1 / (lam - r)), from the first of
+    ``starts`` that is 1e-9 max(1, W) or more from every known root (nearer, the two terms
+    cancel) and converges. Returns (lam, x, last step), x the right singular vector of
+    F(lam)'s smallest singular value."""
+    far = 1e-9 * max(1.0, prob.speed)
+    tried = []
+    for lam0 in starts:
+        if not np.isfinite(lam0) or np.min(np.abs(lam0 - known), initial=np.inf) < far or len(tried) == 3:
+            continue
+        tried.append(lam0)
+        lam = complex(lam0)
+        for _ in range(maxit):
+            F, dF = prob.F(lam, q, pw, k)
+            try:
+                step = 1.0 / (np.trace(np.linalg.solve(F, dF)) - np.sum(1.0 / (lam - known)))
+            except np.linalg.LinAlgError:  # F(lam) exactly singular: lam is a root
+                step = 0.0
+            lam -= step
+            if not np.isfinite(lam) or abs(step) < tol:
+                break
+        if np.isfinite(lam) and abs(step) < tol and np.min(np.abs(lam - known), initial=np.inf) >= far:
+            x = np.linalg.svd(prob.F(lam, q, pw, k)[0])[2][-1].conj()
+            return lam, x, abs(step)
+    raise SolverError(f"deflated Newton from {', '.join(f'{l:.9g}' for l in tried) or 'no start'} 1/s did not "
+                      f"converge to a root other than {', '.join(f'{l:.9g}' for l in known)} 1/s")
+
+
+def _dense_fallback(system, speed, inputs, why):
+    """The dense Eq. 8 reference at this speed when the reduced iteration cannot separate
+    the thermal roots (reported: diagnostics ``fallback``); SolverError when the machine is
+    too large for it."""
+    try:
+        out = _thermal_dense(system, speed, inputs)
+    except ModelError as err:
+        raise SolverError(
+            f"thermal modes of hot spots {[h.hotspot for h in inputs]} at W={speed:.6g} rad/s "
+            f"(machine {system.name!r}): {why}; the dense fallback is not possible: {err}"
+        ) from err
+    return replace(out, diagnostics={**out.diagnostics, "fallback": f"dense: {why}"})
 
 
 def thermal_modes(system: RotorSystem, speed: float, inputs, method: str = "reduced") -> ThermalModes:
