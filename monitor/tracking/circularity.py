@@ -24,6 +24,7 @@ from __future__ import annotations
 import numpy as np
 
 from .projection import phi
+from .quality import rows_seen
 
 __all__ = ["counter_rotation_lr"]
 
@@ -54,14 +55,8 @@ def counter_rotation_lr(T, Z, W, onset: float, lam: complex, X=None, min_cells: 
         in it (chi2 with 2 k dof when the rotation is circular).
     """
     lr, k = 0.0, 0
-    om = abs(lam.imag)
     for j in range(Z.shape[1]):
-        m = np.flatnonzero(W[:, j] > 0)
-        t = T[m, j]
-        # a dropout after the onset that could hide 1/8 turn (before the onset the vector is steady)
-        hole = np.flatnonzero(om * (t[1:] - np.maximum(t[:-1], onset)) >= np.pi / 4)
-        if hole.size:
-            m = m[hole[-1] + 1:]
+        m = rows_seen(W, T, j, lam.imag, onset)
         if m.size < min_cells:
             continue
         f = phi(lam, np.maximum(T[m, j] - onset, 0.0))

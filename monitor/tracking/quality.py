@@ -68,6 +68,17 @@ class ProbeQuality:
         return q
 
 
+def rows_seen(W, T, j, omega: float, onset: float = -math.inf):
+    """Indices of probe j's cells (W > 0) after its last dropout that could hide 1/8 turn
+    at |omega| (rad/s), counting only the time after ``onset`` (s): a rotation is seen,
+    never inferred across a dropout (a fit may turn round inside it, the alias of a motion
+    that reversed there); before the onset the vector is steady."""
+    rows = np.flatnonzero(W[:, j] > 0)
+    t = T[rows, j]
+    hole = np.flatnonzero(abs(omega) * (t[1:] - np.maximum(t[:-1], onset)) >= math.pi / 4)
+    return rows[hole[-1] + 1 :] if hole.size else rows
+
+
 def opposite_probes(T, Z, W, onset: float, lam: complex, threshold: float, X=None):
     """(forward, backward): the probes whose own rows prefer lambda, resp. conj(lambda),
     by a likelihood ratio 2 (RSS_other - RSS_own) above ``threshold`` (chi2, 2 dof), and
@@ -84,12 +95,7 @@ def opposite_probes(T, Z, W, onset: float, lam: complex, threshold: float, X=Non
     if lam.imag == 0:
         return fwd, bwd
     for j in range(Z.shape[1]):
-        rows = np.flatnonzero(W[:, j] > 0)
-        # a dropout that could hide 1/8 turn: the direction must show in the rows after it
-        # (a fit may turn round inside it, the alias of a motion that reversed there)
-        hole = np.flatnonzero(abs(lam.imag) * np.diff(T[rows, j]) >= math.pi / 4)
-        if hole.size:
-            rows = rows[hole[-1] + 1 :]
+        rows = rows_seen(W, T, j, lam.imag)  # the direction must show after the last dropout
         if rows.size < 6:
             continue
         sl = slice(int(rows[0]), None)
