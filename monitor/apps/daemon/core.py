@@ -33,9 +33,7 @@ from __future__ import annotations
 import asyncio
 import errno
 import fcntl
-import json
 import logging
-import math
 import os
 import signal
 import time
@@ -56,12 +54,9 @@ from monitor.apps.daemon.nats import NatsSource
 from monitor.apps.daemon.opcua import OpcuaSource
 from monitor.apps.daemon.outputs import RerunSink, RollingMcap
 from monitor.apps.daemon.ratelimit import RejectLog
+from monitor.apps.daemon.restart import alarms_seen, recover_files, replay_recorded
 from monitor.apps.daemon.tail import CsvTail, McapTail
 from monitor.apps.daemon.tcp import TcpSource
-from monitor.io.mcapfile import ReadCounter, iter_messages
-from monitor.io.recover import recover_mcap
-from monitor.io.records import TOPIC_EVENTS, TOPIC_VECTORS
-from spiralwatch_errors import SpiralwatchError
 
 __all__ = ["Daemon", "DaemonConfig", "DaemonConfigError", "TrackerAdapter", "load_config", "parse_config",
            "write_json_atomic", "read_checkpoint", "REJECT_REASONS", "STATES"]
@@ -182,88 +177,6 @@ class Daemon(Ingest, Checkpointing):
         self.sink_error_counts[sink] = self.sink_error_counts.get(sink, 0) + 1
         self.reject_log(f"{sink} sink error", sink, f"{type(err).__name__}: {err}", time.monotonic())
 
-    # ------------------------------------------------------------------ replay and recovery
-
-    def _replay(self, mr: MachineRuntime, sink: RollingMcap) -> int:
-        """Feed the tracker the samples recorded after the checkpoint (from the MCAP file
-        current at the checkpoint onwards, newer than the checkpoint per probe)."""
-        if not self.config.replay_on_start or mr.replay_from is None:
-            return 0
-        m = RollingMcap.PATTERN.search(mr.replay_from)
-        first = int(m.group(1)) if m else 0
-        files = [p for p in sink.files_on_disk() if int(RollingMcap.PATTERN.search(p.name).group(1)) >= first]
-        if files and files[0].name != mr.replay_from:
-            log.warning("machine %s: %s (current at the checkpoint) is missing; replaying the files after it",
-                        mr.name, mr.replay_from)
-        n = 0
-        cut = dict(mr.last_t)
-        cut_ev = mr.last_event_t
-        seen_ev = set(mr.recent_events)
-        for p in files:
-            counter = ReadCounter(str(p))
-            try:
-                for topic, _t, obj in iter_messages(p, probes=mr.cfg.probes, report=counter):
-                    if topic == TOPIC_VECTORS:
-                        if obj.t <= cut.get(obj.probe, -math.inf):
-                            continue
-                        self._track(mr, obj, live=False)
-                        mr.validator.check(obj.t, obj.probe, obj.amplitude_um_pp, obj.phase_lag_deg,
-                                           obj.speed_rpm, obj.quality, "")
-                        n += 1
-                    elif topic == TOPIC_EVENTS:
-                        if (obj.t, obj.kind) in seen_ev or (cut_ev is not None and obj.t < cut_ev):
-                            continue
-                        self._apply_event(mr, obj)
-            except SpiralwatchError as err:
-                log.error("machine %s: cannot replay %s: %s", mr.name, p.name, err)
-        if n:
-            log.info("machine %s: replayed %d samples recorded after the checkpoint", mr.name, n)
-        return n
-
-    def _alarms_seen(self, path) -> None:
-        """(t, kind) of the alarms already in the alarm file (its last MiB), per machine: an
-        alarm raised again by a resend after a kill -9 is not written twice."""
-        try:
-            with open(path, "rb") as f:
-                f.seek(0, os.SEEK_END)
-                f.seek(max(0, f.tell() - (1 << 20)))
-                tail = f.read()
-        except OSError:
-            return
-        for line in tail.splitlines():
-            try:
-                a = json.loads(line)
-                mr = self.machines.get(a.get("machine"))
-                if mr is not None:
-                    mr.alarms_seen.add((a["t"], a["kind"]))
-            except (ValueError, KeyError, TypeError, AttributeError):
-                continue  # the first (cut) line, or one torn by a kill
-
-    def _recover_files(self, sink: RollingMcap) -> None:
-        """Rewrite the machine's footerless files (a kill) into valid MCAP, in place."""
-        for p in sink.files_on_disk():
-            try:
-                with open(p, "rb") as f:
-                    f.seek(0, os.SEEK_END)
-                    size = f.tell()
-                    f.seek(max(0, size - 8))
-                    tail = f.read(8)
-            except OSError:
-                continue
-            if tail == b"\x89MCAP0\r\n" and size > 16:
-                continue
-            tmp = p.with_name(f".{p.name}.recovered.tmp")
-            try:
-                rep = recover_mcap(p, tmp)
-                os.replace(tmp, p)
-                log.info("recovered %s: %d messages kept (%s)", p.name, rep.accepted, rep.lost or "complete")
-            except Exception as err:  # noqa: BLE001 - keep the original, it is still salvageable
-                log.error("could not recover %s: %s (the file is kept as it is)", p.name, err)
-                try:
-                    tmp.unlink()
-                except OSError:
-                    pass
-
     # ------------------------------------------------------------------ lifecycle
 
     def _lock(self) -> None:
@@ -301,18 +214,18 @@ class Daemon(Ingest, Checkpointing):
             if cfg.mcap is not None:
                 sink = RollingMcap(cfg.mcap, mr.cfg)
                 if ck is not None:
-                    n = self._replay(mr, sink)
+                    n = replay_recorded(mr, sink, self._track, self._apply_event) if cfg.replay_on_start else 0
                     self.replayed += n
                     mr.restored_clean = mr.restored_clean and n == 0
                 if cfg.mcap.recover_on_start:
-                    self._recover_files(sink)
+                    recover_files(sink)
                 sink.open()
                 mr.sink = sink
             mr.resume_t = dict(mr.last_t)
             mr.resume_event_t = mr.last_event_t
         if cfg.alarms_path is not None:
             cfg.alarms_path.parent.mkdir(parents=True, exist_ok=True)
-            self._alarms_seen(cfg.alarms_path)
+            alarms_seen(cfg.alarms_path, self.machines)
             self.alarm_file = open(cfg.alarms_path, "a", encoding="utf-8")
         if cfg.rerun is not None:
             try:
